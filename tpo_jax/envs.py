@@ -1,0 +1,256 @@
+"""Environment registry: the paper's six MJX locomotion tasks and a tiny pure-JAX task for tests.
+
+Every env exposes the same small, pure interface, for one (unbatched) environment:
+
+    state = env.reset(key)            # EnvState
+    state = env.step(state, action)   # EnvState, no auto-reset
+
+`step` counts time and raises `truncated` at `episode_length`; physics failure (a fallen robot)
+raises `terminated`. The two are kept apart so that GAE and the tree search bootstrap through a
+time limit but not through a termination. Auto-reset is the caller's job (see `rollout.py`), since
+the tree search must be able to step any stored state, including one that ends an episode.
+
+Actions are in the normalised box [-1, 1]^A; `step` clips them and scales them into the actuator's
+control range (Humanoid's is ±0.4), so policies and the search never see env-specific bounds.
+
+Letters: O observation size, A action size.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class EnvState:
+  """State of one environment. Batched states carry a leading [B] (or [B, K]) on every leaf."""
+
+  core: Any  # env-specific pytree (a brax `State` for the MJX tasks)
+  obs: jax.Array  # [O] observation after the last step
+  reward: jax.Array  # [] reward of the last step
+  terminated: jax.Array  # [] 1.0 if the last step ended the episode by failure
+  truncated: jax.Array  # [] 1.0 if the last step hit the time limit (and did not terminate)
+  time: jax.Array  # [] int32, steps taken since reset
+
+  @property
+  def done(self) -> jax.Array:
+    return jnp.maximum(self.terminated, self.truncated)
+
+
+class Env:
+  """Base class. Subclasses implement `_reset` and `_step` on their own `core` pytree."""
+
+  name: str = ""
+  observation_size: int
+  action_size: int
+  episode_length: int = 1000
+
+  def __init__(self, ctrl_low: jax.Array, ctrl_high: jax.Array):
+    self.ctrl_low = jnp.asarray(ctrl_low, jnp.float32)  # [A]
+    self.ctrl_high = jnp.asarray(ctrl_high, jnp.float32)  # [A]
+
+  # -- to implement ---------------------------------------------------------------------------
+  def _reset(self, key: jax.Array) -> tuple[Any, jax.Array]:
+    """Returns (core, obs [O])."""
+    raise NotImplementedError
+
+  def _step(self, core: Any, ctrl: jax.Array) -> tuple[Any, jax.Array, jax.Array, jax.Array]:
+    """Returns (core, obs [O], reward [], terminated [])."""
+    raise NotImplementedError
+
+  # -- public -------------------------------------------------------------------------------
+  def reset(self, key: jax.Array) -> EnvState:
+    core, obs = self._reset(key)
+    zero = jnp.zeros((), jnp.float32)
+    return EnvState(core, obs, zero, zero, zero, jnp.zeros((), jnp.int32))
+
+  def step(self, state: EnvState, action: jax.Array) -> EnvState:
+    """One env step from `state` with a normalised action in [-1, 1]^A."""
+    ctrl = self.scale_action(action)
+    core, obs, reward, terminated = self._step(state.core, ctrl)
+    time = state.time + 1
+    terminated = terminated.astype(jnp.float32)
+    truncated = (time >= self.episode_length).astype(jnp.float32) * (1.0 - terminated)
+    return EnvState(core, obs, reward.astype(jnp.float32), terminated, truncated, time)
+
+  def scale_action(self, action: jax.Array) -> jax.Array:
+    """Maps [-1, 1]^A onto [ctrl_low, ctrl_high]; values outside the box are clipped."""
+    unit = (jnp.clip(action, -1.0, 1.0) + 1.0) / 2.0
+    return self.ctrl_low + unit * (self.ctrl_high - self.ctrl_low)
+
+
+# ------------------------------------------------------------------------------------------------
+# Tiny pure-JAX env with a known optimum.
+
+
+class PointEnv(Env):
+  """A point in R^A pulled to the origin: the optimum is known in closed form.
+
+  p_0 ~ U[-1, 1]^A, p_{t+1} = p_t + dt * a_t, r_t = -|p_{t+1}|^2 / A.
+  The greedy (and optimal) action is a* = clip(-p / dt, -1, 1); once at the origin the best
+  reward is 0 per step. The episode terminates if any coordinate leaves [-2, 2], which a good
+  policy never does, so termination handling is still exercised by bad ones.
+  """
+
+  name = "point"
+
+  def __init__(self, action_size: int = 2, episode_length: int = 50, dt: float = 0.25):
+    self.observation_size = action_size
+    self.action_size = action_size
+    self.episode_length = episode_length
+    self.dt = dt
+    super().__init__(-jnp.ones(action_size), jnp.ones(action_size))
+
+  def _reset(self, key):
+    p = jax.random.uniform(key, (self.action_size,), minval=-1.0, maxval=1.0)
+    return p, p
+
+  def _step(self, core, ctrl):
+    p = core + self.dt * ctrl
+    reward = -jnp.sum(jnp.square(p)) / self.action_size
+    terminated = jnp.any(jnp.abs(p) > 2.0)
+    return p, p, reward, terminated
+
+  def best_action(self, obs: jax.Array) -> jax.Array:
+    """The closed-form optimal action for observation `obs` (= position)."""
+    return jnp.clip(-obs / self.dt, -1.0, 1.0)
+
+
+# ------------------------------------------------------------------------------------------------
+# MJX tasks.
+
+
+class BraxEnv(Env):
+  """One of brax's locomotion envs on the `mjx` backend, behind the `Env` interface.
+
+  The brax `State` is kept whole as `core`, so brax's own reward and termination logic runs
+  unchanged; brax's `done` is termination only (we add the time limit ourselves).
+  """
+
+  def __init__(self, name: str, brax_env: Any, episode_length: int = 1000):
+    self.name = name
+    self._env = brax_env
+    self.observation_size = int(brax_env.observation_size)
+    self.action_size = int(brax_env.action_size)
+    self.episode_length = episode_length
+    ctrl_range = brax_env.sys.actuator_ctrlrange
+    super().__init__(ctrl_range[:, 0], ctrl_range[:, 1])
+
+  @property
+  def sys(self):
+    return self._env.sys
+
+  @property
+  def dt(self):
+    return self._env.dt
+
+  def _reset(self, key):
+    s = self._env.reset(key)
+    return s, s.obs
+
+  def _step(self, core, ctrl):
+    s = self._env.step(core, ctrl)
+    return s, s.obs, s.reward, s.done
+
+
+def _make_mjx_swimmer():
+  """Gym's Swimmer on MJX: brax ships `swimmer.xml` but only for its `generalized` backend.
+
+  MJX supports the XML's fluid (density 4000, viscosity 0.1, MuJoCo's inertia model), so we build
+  a brax `PipelineEnv` on it with backend `mjx`. Reward (as Gym v2): forward velocity of the
+  front tip minus 1e-4 * |a|^2; observation qpos[2:] (3) and qvel (5); frame skip 4 (dt = 0.04);
+  no termination.
+  """
+  from brax.envs.base import PipelineEnv, State
+  from brax.io import mjcf
+  from etils import epath
+
+  class MjxSwimmer(PipelineEnv):
+    def __init__(self, ctrl_cost_weight: float = 1e-4, reset_noise_scale: float = 0.1):
+      sys = mjcf.load(epath.resource_path("brax") / "envs/assets/swimmer.xml")
+      super().__init__(sys=sys, backend="mjx", n_frames=4)
+      self._ctrl_cost_weight = ctrl_cost_weight
+      self._noise_scale = reset_noise_scale
+
+    def reset(self, rng):
+      k1, k2 = jax.random.split(rng)
+      s = self._noise_scale
+      qpos = self.sys.init_q + jax.random.uniform(k1, (self.sys.q_size(),), minval=-s, maxval=s)
+      qvel = jax.random.uniform(k2, (self.sys.qd_size(),), minval=-s, maxval=s)
+      ps = self.pipeline_init(qpos, qvel)
+      zero = jnp.zeros(())
+      metrics = {"x_velocity": zero}
+      return State(ps, self._obs(ps), zero, zero, metrics)
+
+    def step(self, state, action):
+      ps0 = state.pipeline_state
+      ps = self.pipeline_step(ps0, action)
+      x_velocity = (ps.q[0] - ps0.q[0]) / self.dt
+      reward = x_velocity - self._ctrl_cost_weight * jnp.sum(jnp.square(action))
+      metrics = {"x_velocity": x_velocity}
+      return state.replace(pipeline_state=ps, obs=self._obs(ps), reward=reward, metrics=metrics)
+
+    def _obs(self, ps):
+      return jnp.concatenate([ps.q[2:], ps.qd])
+
+  return MjxSwimmer()
+
+
+def _brax(name: str) -> Callable[[], Any]:
+  def make():
+    from brax import envs as brax_envs
+
+    return brax_envs.get_environment(name, backend="mjx")
+
+  return make
+
+
+# name -> constructor of the inner brax env (built lazily: MJX model building takes seconds).
+_MJX_TASKS: dict[str, Callable[[], Any]] = {
+    "ant": _brax("ant"),
+    "halfcheetah": _brax("halfcheetah"),
+    "hopper": _brax("hopper"),
+    "humanoid": _brax("humanoid"),
+    "swimmer": _make_mjx_swimmer,
+    "walker2d": _brax("walker2d"),
+}
+_TINY_TASKS: dict[str, Callable[..., Env]] = {"point": PointEnv}
+
+MJX_ENVS: tuple[str, ...] = tuple(sorted(_MJX_TASKS))
+ALL_ENVS: tuple[str, ...] = MJX_ENVS + tuple(sorted(_TINY_TASKS))
+
+# Table 1 of the paper (Gym v2 sizes), for the README's side-by-side table.
+PAPER_SIZES: dict[str, tuple[int, int, float]] = {
+    "ant": (111, 8, 1.0),
+    "halfcheetah": (17, 6, 1.0),
+    "hopper": (11, 3, 1.0),
+    "humanoid": (376, 17, 0.4),
+    "swimmer": (8, 2, 1.0),
+    "walker2d": (17, 6, 1.0),
+}
+
+
+def check_name(name: str) -> None:
+  """Raises a ValueError listing the valid names if `name` is not registered. Imports nothing."""
+  if name not in ALL_ENVS:
+    raise ValueError(f"unknown env {name!r}; valid envs: {', '.join(ALL_ENVS)}")
+
+
+@functools.cache
+def _load_cached(name: str, episode_length: int | None) -> Env:
+  if name in _TINY_TASKS:
+    kwargs = {} if episode_length is None else {"episode_length": episode_length}
+    return _TINY_TASKS[name](**kwargs)
+  return BraxEnv(name, _MJX_TASKS[name](), episode_length or 1000)
+
+
+def load(name: str, episode_length: int | None = None) -> Env:
+  """Builds (once per process) the env registered as `name`."""
+  check_name(name)
+  return _load_cached(name, episode_length)

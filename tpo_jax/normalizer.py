@@ -1,0 +1,49 @@
+"""Running observation normalisation (mean/variance over every observation seen so far).
+
+Chan et al.'s parallel update merges a whole batch at once, so it can run inside the jitted train
+step. Observations are normalised as clip((o - mean) / std, -10, 10).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+CLIP = 10.0
+EPS = 1e-8
+
+
+@struct.dataclass
+class RunningStats:
+  count: jax.Array  # [] float32 number of observations merged
+  mean: jax.Array  # [O]
+  m2: jax.Array  # [O] sum of squared deviations from the mean
+
+  @property
+  def std(self) -> jax.Array:
+    # Before any data, normalise with unit std rather than dividing by sqrt(EPS).
+    var = jnp.where(self.count > 0, self.m2 / jnp.maximum(self.count, 1.0), 1.0)
+    return jnp.sqrt(var + EPS)
+
+
+def init(observation_size: int) -> RunningStats:
+  zeros = jnp.zeros((observation_size,), jnp.float32)
+  return RunningStats(jnp.zeros((), jnp.float32), zeros, zeros)
+
+
+def update(stats: RunningStats, obs: jax.Array) -> RunningStats:
+  """Merges a batch `obs` [..., O] into `stats`."""
+  batch = obs.reshape(-1, obs.shape[-1])
+  n = jnp.asarray(batch.shape[0], jnp.float32)
+  batch_mean = jnp.mean(batch, axis=0)
+  batch_m2 = jnp.sum(jnp.square(batch - batch_mean), axis=0)
+  total = stats.count + n
+  delta = batch_mean - stats.mean
+  mean = stats.mean + delta * n / total
+  m2 = stats.m2 + batch_m2 + jnp.square(delta) * stats.count * n / total
+  return RunningStats(total, mean, m2)
+
+
+def normalize(stats: RunningStats, obs: jax.Array) -> jax.Array:
+  return jnp.clip((obs - stats.mean) / stats.std, -CLIP, CLIP)
