@@ -1,0 +1,39 @@
+# Every target sets itself up: the first use creates .venv and installs pinned dependencies.
+# GPU: make train EXTRAS=dev,cuda   (installs jax[cuda12] into the same venv)
+PYTHON  ?= python3
+VENV    := .venv
+BIN     := $(VENV)/bin
+EXTRAS  ?= dev
+STAMP   := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
+comma   := ,
+ENV     ?= ant
+PRESET  ?= paper
+MODE    ?= $(if $(RESTORE),tpo,pair)
+ARGS    ?=
+
+.PHONY: train test lint eval sweep report tensorboard bench-ppo bench-search clean
+
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e ".[$(EXTRAS)]"
+	@touch $@
+
+train: $(STAMP)
+	$(BIN)/python -m tpo_jax.train --env $(ENV) --preset $(PRESET) --mode $(MODE) \
+	  $(if $(RESTORE),--restore $(RESTORE)) $(if $(NAME),--name $(NAME)) $(ARGS)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+lint: $(STAMP)
+	$(BIN)/ruff check tpo_jax tests benchmarks
+
+bench-ppo: $(STAMP)
+	$(BIN)/python benchmarks/bench_ppo.py --env $(ENV) $(ARGS)
+
+bench-search: $(STAMP)
+	$(BIN)/python benchmarks/bench_search.py --env $(ENV) $(ARGS)
+
+clean:
+	rm -rf $(VENV) .cache .pytest_cache

@@ -1,0 +1,203 @@
+"""Checkpoints of the *full* train state (params, optimiser, normaliser, envs, RNG, counters).
+
+A restore is an exact continuation, not a warm start. Layout, one orbax `CheckpointManager`:
+
+    runs/<name>/checkpoints/<iteration>/{state, meta, commit_success.txt}
+
+`meta` is JSON: the effective config plus the sizes a restore must match. orbax writes each save
+into a temporary folder and renames it when complete, so a crash mid-save leaves the previous
+checkpoint usable; temporaries a crash leaves behind are removed on the next open. The step is the
+global iteration counter, which only grows across phases (orbax skips a save whose step is not
+above the latest).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+FORMAT_VERSION = 1
+
+
+class CheckpointError(RuntimeError):
+  """A checkpoint that cannot be used; the message is one line for the user."""
+
+
+def _is_step_dir(path: str) -> bool:
+  return os.path.isdir(os.path.join(path, "state")) or os.path.isfile(
+      os.path.join(path, "_CHECKPOINT_METADATA"))
+
+
+def resolve(path: str) -> tuple[str, int]:
+  """Finds (checkpoints_dir, step) for a run dir, a checkpoints dir or one step's dir."""
+  path = os.path.abspath(path)
+  if not os.path.exists(path):
+    raise CheckpointError(f"checkpoint path {path} does not exist")
+  if _is_step_dir(path):
+    name = os.path.basename(path)
+    if not name.isdigit():
+      raise CheckpointError(f"{path} is not a checkpoint step folder (expected a number)")
+    return os.path.dirname(path), int(name)
+  directory = os.path.join(path, "checkpoints") if os.path.isdir(
+      os.path.join(path, "checkpoints")) else path
+  steps = _complete_steps(directory)
+  if not steps:
+    raise CheckpointError(f"no complete checkpoint under {path}")
+  return directory, max(steps)
+
+
+def _complete_steps(directory: str) -> list[int]:
+  if not os.path.isdir(directory):
+    return []
+  return sorted(int(n) for n in os.listdir(directory)
+                if n.isdigit() and os.path.isfile(os.path.join(directory, n, "commit_success.txt")))
+
+
+def latest_complete(directory: str) -> int | None:
+  """The newest fully written step under a checkpoints folder, or None."""
+  steps = _complete_steps(directory)
+  return max(steps) if steps else None
+
+
+def _clean_temporaries(directory: str) -> None:
+  """Removes folders an interrupted save left behind (orbax names them *.orbax-checkpoint-tmp*)."""
+  if not os.path.isdir(directory):
+    return
+  for name in os.listdir(directory):
+    full = os.path.join(directory, name)
+    if "tmp" in name and os.path.isdir(full):
+      shutil.rmtree(full, ignore_errors=True)
+
+
+class Checkpointer:
+  """Saves and restores TrainState pytrees under one run's `checkpoints/` folder."""
+
+  def __init__(self, directory: str, max_to_keep: int = 3, keep_steps: tuple[int, ...] = ()):
+    self.directory = os.path.abspath(directory)
+    _clean_temporaries(self.directory)
+    from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
+
+    # Keep the latest `max_to_keep`, plus named steps forever (the PPO checkpoint at the switch).
+    policy = pp.AnyPreservationPolicy(
+        [pp.LatestN(max_to_keep)] + ([pp.CustomSteps(list(keep_steps))] if keep_steps else []))
+    options = ocp.CheckpointManagerOptions(
+        create=True, enable_async_checkpointing=False, preservation_policy=policy)
+    self._manager = ocp.CheckpointManager(self.directory, options=options)
+
+  def save(self, step: int, state: Any, meta: dict) -> None:
+    meta = {**meta, "format_version": FORMAT_VERSION, "step": int(step)}
+    self._manager.save(
+        int(step),
+        args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
+        force=True)
+    self._manager.wait_until_finished()
+
+  def close(self) -> None:
+    self._manager.close()
+
+
+def read_meta(path: str) -> tuple[str, int, dict]:
+  """(checkpoints_dir, step, meta) of the checkpoint at `path`; clear errors when unusable."""
+  directory, step = resolve(path)
+  step_dir = os.path.join(directory, str(step))
+  if not os.path.isfile(os.path.join(step_dir, "commit_success.txt")):
+    raise CheckpointError(f"checkpoint {step_dir} is incomplete (its save never finished)")
+  try:
+    manager = ocp.CheckpointManager(directory)
+    meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
+    manager.close()
+  except Exception as e:  # orbax raises many kinds on a damaged folder
+    raise CheckpointError(f"checkpoint {step_dir} is corrupt: cannot read its metadata "
+                          f"({type(e).__name__})") from None
+  if not isinstance(meta, dict) or "config" not in meta:
+    raise CheckpointError(f"checkpoint {step_dir} has no config in its metadata")
+  return directory, step, meta
+
+
+def check_compatible(meta: dict, expected: dict, path: str) -> None:
+  """Refuses a checkpoint whose env or network/observation sizes differ from `expected`."""
+  for key in ("env", "observation_size", "action_size", "hidden_sizes", "num_envs", "num_seeds"):
+    saved, want = meta.get(key), expected.get(key)
+    if isinstance(saved, list):
+      saved = tuple(saved)
+    if isinstance(want, list):
+      want = tuple(want)
+    if saved != want:
+      raise CheckpointError(
+          f"checkpoint {path} does not match this run: {key} is {saved} there, {want} here")
+
+
+def restore(path: str, target: Any, expected: dict) -> tuple[Any, dict]:
+  """Restores the full state at `path` into the structure of `target` (a TrainState)."""
+  directory, step, meta = read_meta(path)
+  check_compatible(meta, expected, path)
+  abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
+  try:
+    manager = ocp.CheckpointManager(directory)
+    state = manager.restore(
+        step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))).state
+    manager.close()
+  except Exception as e:
+    raise CheckpointError(f"checkpoint {directory}/{step} is corrupt or does not match this "
+                          f"program's state ({type(e).__name__})") from None
+  _check_shapes(state, target, f"{directory}/{step}")
+  return state, meta
+
+
+def _check_shapes(restored: Any, target: Any, where: str) -> None:
+  bad = [
+      (jax.tree_util.keystr(k), np.shape(a), np.shape(b))
+      for (k, a), b in zip(jax.tree_util.tree_leaves_with_path(restored), jax.tree.leaves(target),
+                           strict=True)
+      if np.shape(a) != np.shape(b)
+  ]
+  if bad:
+    k, a, b = bad[0]
+    raise CheckpointError(f"checkpoint {where} does not match this run: {k} has shape {a}, "
+                          f"expected {b}")
+
+
+def restore_raw(path: str) -> tuple[dict, dict]:
+  """The saved state as nested dicts of arrays (no target needed), and its meta."""
+  directory, step, meta = read_meta(path)
+  try:
+    manager = ocp.CheckpointManager(directory)
+    state = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore())).state
+    manager.close()
+  except Exception as e:
+    raise CheckpointError(f"checkpoint {directory}/{step} is corrupt ({type(e).__name__})") from None
+  return state, meta
+
+
+def load_policy(path: str, deterministic: bool = True):
+  """Rebuilds a policy from a checkpoint directory alone (its saved config names the sizes).
+
+  Returns (policy_fn, config) where policy_fn(obs [..., O], key=None) -> action [..., A] in the
+  normalised action box, using the saved observation normaliser. Sampling needs a key when
+  `deterministic` is False.
+  """
+  from tpo_jax import config as config_lib
+  from tpo_jax import networks as networks_lib
+  from tpo_jax import normalizer
+
+  raw, meta = restore_raw(path)
+  config = config_lib.from_dict(meta["config"])
+  networks = networks_lib.make_networks(
+      meta["observation_size"], meta["action_size"], config.hidden_sizes, config.init_std)
+  params = networks_lib.Params(policy=raw["params"]["policy"], value=raw["params"]["value"])
+  stats = normalizer.RunningStats(**raw["obs_stats"])
+  if config.num_seeds > 1:  # a vmapped-seeds run: take the first seed
+    params, stats = jax.tree.map(lambda x: x[0], (params, stats))
+
+  def policy_fn(obs, key=None):
+    mean, std = networks.policy(params, normalizer.normalize(stats, obs))
+    if deterministic:
+      return mean
+    return networks_lib.sample_action(key, mean, std)
+
+  return policy_fn, config

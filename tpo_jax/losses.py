@@ -1,0 +1,159 @@
+"""Losses of both phases (paper §4) and GAE. Pure functions returning `(loss, metrics)`.
+
+Phase 1 (PPO):   L = L^CLIP(θ) + c1 · L^VF(φ)           Eq. (4)-(7), no entropy bonus.
+Phase 2 (TPO):   L = L^PF(θ)   + c3 · L^VF(φ)           Eq. (5), (6), (8), (9).
+
+Letters: T time, B envs, A action dims, M minibatch.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from tpo_jax import networks as networks_lib
+
+
+def gae(
+    rewards: jax.Array,
+    values: jax.Array,
+    next_values: jax.Array,
+    terminated: jax.Array,
+    done: jax.Array,
+    discount: float,
+    gae_lambda: float,
+) -> tuple[jax.Array, jax.Array]:
+  """Generalised advantage estimation over a rollout, as a reverse `lax.scan`.
+
+  δ_t = r_t + γ (1 - term_t) v(s_{t+1}) - v(s_t);   A_t = δ_t + γ λ (1 - done_t) A_{t+1}.
+  `next_values` is v of the observation *reached* by step t, before any auto-reset, so a time
+  limit bootstraps (truncation is not termination) while the advantage recursion still stops at
+  every episode boundary.
+
+  Args: all [T, B]. `terminated`/`done` are 0/1 floats; done = terminated or truncated.
+  Returns: (advantages [T, B], value targets [T, B] = advantages + values).
+  """
+  deltas = rewards + discount * (1.0 - terminated) * next_values - values
+
+  def backward(carry, x):
+    delta, d = x
+    advantage = delta + discount * gae_lambda * (1.0 - d) * carry
+    return advantage, advantage
+
+  _, advantages = jax.lax.scan(
+      backward, jnp.zeros_like(deltas[0]), (deltas, done), reverse=True
+  )
+  return advantages, advantages + values
+
+
+def clipped_value_error(
+    values: jax.Array, old_values: jax.Array, targets: jax.Array, clip_eps: float
+) -> jax.Array:
+  """L^VF per sample, Eq. (5)-(6): max((V^CLIP - V^targ)^2, (V - V^targ)^2). [M] -> [M].
+
+  V^CLIP = V_old + clip(V - V_old, -ε, ε).
+  """
+  clipped = old_values + jnp.clip(values - old_values, -clip_eps, clip_eps)
+  return jnp.maximum(jnp.square(clipped - targets), jnp.square(values - targets))
+
+
+@struct.dataclass
+class PPOBatch:
+  obs: jax.Array  # [M, O] normalised observations, as the policy saw them
+  action: jax.Array  # [M, A] sampled (unclipped) actions
+  log_prob: jax.Array  # [M] log π_old(a|s)
+  value: jax.Array  # [M] v_old(s)
+  advantage: jax.Array  # [M]
+  target: jax.Array  # [M] value targets
+
+
+def ppo_loss(
+    params: networks_lib.Params,
+    networks: networks_lib.Networks,
+    batch: PPOBatch,
+    clip_eps: float,
+    value_coef: float,
+    normalize_advantages: bool = True,
+) -> tuple[jax.Array, dict]:
+  """Eq. (7): L^CLIP + c1 L^VF. L^CLIP = E[max(-τ A, -clip(τ, 1-ε, 1+ε) A)], τ = π/π_old."""
+  mean, std = networks.policy(params, batch.obs)
+  log_prob = networks_lib.gaussian_log_prob(mean, std, batch.action)
+  ratio = jnp.exp(log_prob - batch.log_prob)
+  adv = batch.advantage
+  if normalize_advantages:
+    adv = (adv - jnp.mean(adv)) / (jnp.std(adv) + 1e-8)
+  surrogate = jnp.mean(jnp.maximum(-ratio * adv, -jnp.clip(ratio, 1 - clip_eps, 1 + clip_eps) * adv))
+  values = networks.value(params, batch.obs)
+  value_loss = jnp.mean(clipped_value_error(values, batch.value, batch.target, clip_eps))
+  loss = surrogate + value_coef * value_loss
+  metrics = {
+      "ppo/policy_loss": surrogate,
+      "ppo/value_loss": value_loss,
+      "ppo/approx_kl": jnp.mean((ratio - 1.0) - jnp.log(ratio)),
+      "ppo/clip_fraction": jnp.mean((jnp.abs(ratio - 1.0) > clip_eps).astype(jnp.float32)),
+      "ppo/policy_std": jnp.mean(std),
+  }
+  return loss, metrics
+
+
+@struct.dataclass
+class TPOBatch:
+  obs: jax.Array  # [M, O] normalised observations
+  mu: jax.Array  # [M, A] μ_TS, the visit-weighted mean of the root's children (Eq. 3)
+  sigma: jax.Array  # [M, A] σ_TS, their visit-weighted standard deviation
+  value: jax.Array  # [M] v_old(s)
+  target: jax.Array  # [M] value targets (GAE on the search's trajectories)
+  weight: jax.Array  # [M] 1 for real samples, 0 for empty replay slots
+
+
+def tpo_policy_loss(
+    mean: jax.Array,
+    std: jax.Array,
+    mu_ts: jax.Array,
+    sigma_ts: jax.Array,
+    sigma_coef: float,
+    log_sigma: bool,
+) -> jax.Array:
+  """L^PF per sample, Eq. (8): Σ_a (μ_TS - μ_θ)^2 + c2 (σ_TS - σ_θ)^2.  [M, A] -> [M].
+
+  With `log_sigma` the second term compares log σ instead (scale-free, and it cannot push σ_θ
+  through zero); see docs/fidelity.md for the default.
+  """
+  mean_term = jnp.sum(jnp.square(mu_ts - mean), axis=-1)
+  if log_sigma:
+    sigma_term = jnp.sum(jnp.square(jnp.log(sigma_ts) - jnp.log(std)), axis=-1)
+  else:
+    sigma_term = jnp.sum(jnp.square(sigma_ts - std), axis=-1)
+  return mean_term + sigma_coef * sigma_term
+
+
+def tpo_loss(
+    params: networks_lib.Params,
+    networks: networks_lib.Networks,
+    batch: TPOBatch,
+    clip_eps: float,
+    value_coef: float,
+    sigma_coef: float,
+    log_sigma: bool,
+    min_sigma: float = 1e-3,
+) -> tuple[jax.Array, dict]:
+  """Eq. (9): L^PF + c3 L^VF, weighted over the valid samples of the replay buffer."""
+  mean, std = networks.policy(params, batch.obs)
+  sigma_ts = jnp.maximum(batch.sigma, min_sigma)
+  per_sample = tpo_policy_loss(mean, std, batch.mu, sigma_ts, sigma_coef, log_sigma)
+  weight = batch.weight
+  denom = jnp.maximum(jnp.sum(weight), 1.0)
+  policy_loss = jnp.sum(weight * per_sample) / denom
+  values = networks.value(params, batch.obs)
+  per_value = clipped_value_error(values, batch.value, batch.target, clip_eps)
+  value_loss = jnp.sum(weight * per_value) / denom
+  loss = policy_loss + value_coef * value_loss
+  metrics = {
+      "tpo/policy_loss": policy_loss,
+      "tpo/value_loss": value_loss,
+      "tpo/mean_error": jnp.sum(weight * jnp.mean(jnp.abs(batch.mu - mean), -1)) / denom,
+      "tpo/policy_std": jnp.sum(weight * jnp.mean(std, -1)) / denom,
+      "tpo/sigma_ts": jnp.sum(weight * jnp.mean(sigma_ts, -1)) / denom,
+  }
+  return loss, metrics

@@ -1,0 +1,272 @@
+"""The pure core of training: one iteration of Algorithm 1 as one jitted function.
+
+    init_fn, train_step = make_train_step(config, env)
+    state = init_fn(key)
+    state, metrics = train_step(state, use_search)   # use_search: unbatched bool scalar
+
+An iteration is a rollout of T = num_envs x unroll_length transitions (`rollout.py`), advantage
+and value targets (GAE), and num_epochs x (T / minibatch) Adam steps, all inside the jit:
+
+- PPO iteration (phase 1): the policy samples the actions; loss Eq. (7).
+- TPO iteration (phase 2): the tree search (`search.py`) plays every step; its μ_TS and σ_TS are
+  pushed into a replay buffer of the current plus the last M iterations; loss Eq. (9).
+
+Both branches live in one `lax.cond` on `use_search`. The host passes `use_search` unbatched, so
+when seeds are vmapped (`jax.vmap(train_step, in_axes=(0, None))`) the cond stays a real branch
+and a PPO iteration never pays for the search. `phases` restricts the program to one branch (a
+pure-PPO run then never compiles the search).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from tpo_jax import config as config_lib
+from tpo_jax import envs as envs_lib
+from tpo_jax import losses
+from tpo_jax import networks as networks_lib
+from tpo_jax import normalizer
+from tpo_jax import rollout as rollout_lib
+
+
+@struct.dataclass
+class Replay:
+  """The TPO replay buffer: the last R = M+1 search rollouts, oldest overwritten first."""
+
+  obs: jax.Array  # [R, T, B, O]
+  mu: jax.Array  # [R, T, B, A]
+  sigma: jax.Array  # [R, T, B, A]
+  reward: jax.Array  # [R, T, B]
+  terminated: jax.Array  # [R, T, B]
+  done: jax.Array  # [R, T, B]
+  next_obs: jax.Array  # [R, T, B, O] normalised obs reached by each step (for bootstrap)
+  valid: jax.Array  # [R] 1 once the slot holds a rollout
+  cursor: jax.Array  # [] int32 slot the next rollout goes to
+
+
+@struct.dataclass
+class TrainState:
+  params: networks_lib.Params
+  opt_state: Any
+  obs_stats: normalizer.RunningStats
+  env_state: envs_lib.EnvState  # [B]
+  episodes: rollout_lib.EpisodeStats
+  replay: Replay
+  key: jax.Array
+  iteration: jax.Array  # [] int32 iterations done
+  env_steps: jax.Array  # [] int32 env steps taken (real steps; the search's are not counted)
+
+
+def make_optimizer(config: config_lib.Config) -> optax.GradientTransformation:
+  return optax.chain(
+      optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate)
+  )
+
+
+def make_networks(config: config_lib.Config, env: envs_lib.Env) -> networks_lib.Networks:
+  return networks_lib.make_networks(
+      env.observation_size, env.action_size, config.hidden_sizes, config.init_std
+  )
+
+
+def search_config(config: config_lib.Config):
+  from tpo_jax import search as search_lib
+
+  return search_lib.SearchConfig(
+      num_simulations=config.num_simulations,
+      num_actions=config.num_actions,
+      c_puct=config.c_puct,
+      dirichlet_alpha=config.dirichlet_alpha,
+      dirichlet_weight=config.dirichlet_weight,
+      discount=config.discount,
+      prior=config.prior,
+      expand=config.expand,
+      parallel_simulations=config.parallel_simulations,
+      temperature=config.temperature,
+      temperature_mode=config.temperature_mode,
+  )
+
+
+def _sgd(loss_fn, optimizer, params, opt_state, data, key, num_epochs, minibatch_size):
+  """num_epochs passes over `data` (leaves [N, ...]) in shuffled minibatches of minibatch_size."""
+  num_samples = jax.tree.leaves(data)[0].shape[0]
+  num_minibatches = num_samples // minibatch_size
+
+  def one_minibatch(carry, minibatch):
+    params, opt_state = carry
+    grads, metrics = jax.grad(loss_fn, has_aux=True)(params, minibatch)
+    metrics["sgd/grad_norm"] = optax.global_norm(grads)
+    updates, opt_state = optimizer.update(grads, opt_state, params)
+    return (optax.apply_updates(params, updates), opt_state), metrics
+
+  def one_epoch(carry, key_epoch):
+    order = jax.random.permutation(key_epoch, num_samples)
+    shuffled = jax.tree.map(
+        lambda x: x[order].reshape((num_minibatches, minibatch_size) + x.shape[1:]), data
+    )
+    return jax.lax.scan(one_minibatch, carry, shuffled)
+
+  (params, opt_state), metrics = jax.lax.scan(
+      one_epoch, (params, opt_state), jax.random.split(key, num_epochs)
+  )
+  return params, opt_state, jax.tree.map(jnp.mean, metrics)
+
+
+def make_train_step(
+    config: config_lib.Config, env: envs_lib.Env, phases: Sequence[str] = ("ppo", "tpo")
+):
+  """Returns (init_fn(key) -> TrainState, train_step(state, use_search) -> (state, metrics))."""
+  networks = make_networks(config, env)
+  optimizer = make_optimizer(config)
+  num_envs, unroll = config.num_envs, config.unroll_length
+  replay_size = config.replay_iterations + 1
+  if "tpo" in phases:
+    from tpo_jax import search as search_lib
+
+    search_fn = search_lib.make_search_fn(env, networks, search_config(config))
+
+  def init_fn(key: jax.Array) -> TrainState:
+    key_params, key_env, key_state = jax.random.split(key, 3)
+    params = networks.init(key_params)
+    env_state = jax.vmap(env.reset)(jax.random.split(key_env, num_envs))
+    obs_stats = normalizer.update(normalizer.init(env.observation_size), env_state.obs)
+    o, a = env.observation_size, env.action_size
+    zeros = lambda *shape: jnp.zeros((replay_size, unroll, num_envs) + shape, jnp.float32)
+    replay = Replay(
+        obs=zeros(o), mu=zeros(a), sigma=zeros(a), reward=zeros(), terminated=zeros(),
+        done=zeros(), next_obs=zeros(o), valid=jnp.zeros((replay_size,), jnp.float32),
+        cursor=jnp.zeros((), jnp.int32),
+    )
+    return TrainState(
+        params=params, opt_state=optimizer.init(params), obs_stats=obs_stats,
+        env_state=env_state, episodes=rollout_lib.init_episode_stats(num_envs), replay=replay,
+        key=key_state, iteration=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.int32),
+    )
+
+  def _value_fn(params):
+    return functools.partial(networks.value, params)
+
+  def _advantages(params, tr: rollout_lib.Transition):
+    return losses.gae(tr.reward, tr.value, tr.next_value, tr.terminated, tr.done,
+                      config.discount, config.gae_lambda)
+
+  def _finish(state, key, params, opt_state, env_state, episodes, transitions, replay, metrics):
+    # The normaliser learns from this rollout's raw observations after the update, so every
+    # sample of an iteration is seen through the same statistics.
+    obs_stats = normalizer.update(state.obs_stats, transitions.raw_obs)
+    metrics = {**metrics, **rollout_lib.episode_metrics(episodes)}
+    new = state.replace(
+        params=params, opt_state=opt_state, obs_stats=obs_stats, env_state=env_state,
+        episodes=episodes, replay=replay, key=key, iteration=state.iteration + 1,
+        env_steps=state.env_steps + num_envs * unroll,
+    )
+    return new, metrics
+
+  def ppo_iteration(state: TrainState):
+    key, key_rollout, key_sgd = jax.random.split(state.key, 3)
+    params = state.params
+
+    def act(key_act, obs, env_state):
+      mean, std = networks.policy(params, obs)
+      action = networks_lib.sample_action(key_act, mean, std)
+      return action, {"log_prob": networks_lib.gaussian_log_prob(mean, std, action)}
+
+    env_state, episodes, tr, metrics = rollout_lib.rollout(
+        env, act, _value_fn(params), state.obs_stats, state.env_state, state.episodes,
+        key_rollout, unroll)
+    advantages, targets = _advantages(params, tr)
+    data = losses.PPOBatch(obs=tr.obs, action=tr.action, log_prob=tr.extras["log_prob"],
+                           value=tr.value, advantage=advantages, target=targets)
+    loss_fn = functools.partial(
+        losses.ppo_loss, networks=networks, clip_eps=config.clip_eps,
+        value_coef=config.value_coef, normalize_advantages=config.normalize_advantages)
+    params, opt_state, sgd_metrics = _sgd(
+        lambda p, b: loss_fn(p, batch=b), optimizer, params, state.opt_state,
+        jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), data), key_sgd,
+        config.num_epochs, config.minibatch_size)
+    return _finish(state, key, params, opt_state, env_state, episodes, tr, state.replay,
+                   {**metrics, **sgd_metrics})
+
+  def tpo_iteration(state: TrainState):
+    key, key_rollout, key_sgd = jax.random.split(state.key, 3)
+    params, obs_stats = state.params, state.obs_stats
+
+    def act(key_act, obs, env_state):
+      out = search_fn(params, obs_stats, env_state, key_act)
+      return out.action, {"mu": out.mu, "sigma": out.sigma, "root_value": out.root_value,
+                          "chosen_visits": out.chosen_visits}
+
+    env_state, episodes, tr, metrics = rollout_lib.rollout(
+        env, act, _value_fn(params), obs_stats, state.env_state, state.episodes,
+        key_rollout, unroll)
+    # Push this rollout into the replay ring.
+    rp, slot = state.replay, state.replay.cursor
+    put = lambda buf, x: buf.at[slot].set(x)
+    replay = rp.replace(
+        obs=put(rp.obs, tr.obs), mu=put(rp.mu, tr.extras["mu"]),
+        sigma=put(rp.sigma, tr.extras["sigma"]), reward=put(rp.reward, tr.reward),
+        terminated=put(rp.terminated, tr.terminated), done=put(rp.done, tr.done),
+        next_obs=put(rp.next_obs, tr.next_obs), valid=rp.valid.at[slot].set(1.0),
+        cursor=(slot + 1) % replay_size)
+    # Value targets on every stored rollout, from the current value network (Eq. 5-6).
+    values = networks.value(params, replay.obs)
+    next_values = networks.value(params, replay.next_obs)
+    _, targets = jax.vmap(
+        lambda r, v, nv, t, d: losses.gae(r, v, nv, t, d, config.discount, config.gae_lambda)
+    )(replay.reward, values, next_values, replay.terminated, replay.done)
+    weight = jnp.broadcast_to(replay.valid[:, None, None], replay.reward.shape)
+    data = losses.TPOBatch(obs=replay.obs, mu=replay.mu, sigma=replay.sigma, value=values,
+                           target=targets, weight=weight)
+    loss_fn = functools.partial(
+        losses.tpo_loss, networks=networks, clip_eps=config.clip_eps,
+        value_coef=config.value_coef, sigma_coef=config.sigma_coef,
+        log_sigma=config.log_sigma_loss)
+    params, opt_state, sgd_metrics = _sgd(
+        lambda p, b: loss_fn(p, batch=b), optimizer, params, state.opt_state,
+        jax.tree.map(lambda x: x.reshape((-1,) + x.shape[3:]), data), key_sgd,
+        config.num_epochs, config.minibatch_size)
+    search_metrics = {
+        "search/root_value": jnp.mean(tr.extras["root_value"]),
+        "search/chosen_visits": jnp.mean(tr.extras["chosen_visits"]),
+        "search/sigma_ts": jnp.mean(tr.extras["sigma"]),
+    }
+    return _finish(state, key, params, opt_state, env_state, episodes, tr, replay,
+                   {**metrics, **sgd_metrics, **search_metrics})
+
+  branches = {"ppo": ppo_iteration, "tpo": tpo_iteration}
+  unknown = set(phases) - set(branches)
+  if unknown or not phases:
+    raise ValueError(f"phases must be a non-empty subset of {sorted(branches)}, got {phases}")
+
+  def _with_all_keys(fn, keys):
+    def wrapped(state):
+      new, metrics = fn(state)
+      full = {k: metrics.get(k, jnp.zeros((), jnp.float32)).astype(jnp.float32) for k in keys}
+      return new, full
+
+    return wrapped
+
+  def train_step(state: TrainState, use_search: jax.Array):
+    """One iteration; `use_search` (unbatched) picks the TPO branch."""
+    if len(phases) == 1:
+      new, metrics = branches[phases[0]](state)
+      metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
+    else:
+      # Both branches must return the same metric keys: the union, zero where absent.
+      shapes = [jax.eval_shape(branches[p], state)[1] for p in phases]
+      keys = sorted(set().union(*shapes))
+      new, metrics = jax.lax.cond(
+          use_search, _with_all_keys(tpo_iteration, keys), _with_all_keys(ppo_iteration, keys),
+          state)
+    metrics["train/phase_tpo"] = jnp.asarray(use_search, jnp.float32)
+    return new, metrics
+
+  return init_fn, train_step
+
