@@ -3,9 +3,9 @@
 PYTHON  ?= python3
 VENV    := .venv
 BIN     := $(VENV)/bin
+comma   := ,
 EXTRAS  ?= dev
 STAMP   := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
-comma   := ,
 ENV     ?= ant
 PRESET  ?= paper
 MODE    ?= $(if $(RESTORE),tpo,pair)

@@ -102,7 +102,7 @@ def _sgd(loss_fn, optimizer, params, opt_state, data, key, num_epochs, minibatch
   def one_minibatch(carry, minibatch):
     params, opt_state = carry
     grads, metrics = jax.grad(loss_fn, has_aux=True)(params, minibatch)
-    metrics["sgd/grad_norm"] = optax.global_norm(grads)
+    metrics["sgd/grad_norm"] = optax.tree_utils.tree_l2_norm(grads)
     updates, opt_state = optimizer.update(grads, opt_state, params)
     return (optax.apply_updates(params, updates), opt_state), metrics
 

@@ -1,0 +1,66 @@
+"""Env registry, the tiny env's known optimum, and MJX smoke tests of every registered task."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tpo_jax import envs
+
+
+def test_unknown_env_lists_valid_names():
+  with pytest.raises(ValueError, match="unknown env 'Ant-v2'; valid envs: ant, halfcheetah"):
+    envs.load("Ant-v2")
+
+
+def test_point_env_known_optimum_and_time_limit():
+  env = envs.load("point", episode_length=3)
+  state = env.reset(jax.random.PRNGKey(0))
+  # Best action from p: -p/dt clipped; reward -|p + dt a|^2 / A is then maximal.
+  best = env.best_action(state.obs)
+  r_best = env.step(state, best).reward
+  for a in (jnp.zeros(2), -best, best * 0.5, jnp.ones(2)):
+    assert float(env.step(state, a).reward) <= float(r_best) + 1e-7
+  # The time limit truncates (and does not terminate) on the 3rd step.
+  s = state
+  flags = []
+  for _ in range(3):
+    s = env.step(s, jnp.zeros(2))
+    flags.append((float(s.terminated), float(s.truncated)))
+  assert flags == [(0.0, 0.0), (0.0, 0.0), (0.0, 1.0)]
+
+
+def test_point_env_terminates_outside_the_box():
+  env = envs.load("point")
+  s = env.reset(jax.random.PRNGKey(1))
+  for _ in range(12):  # 12 * 0.25 = 3 > 2 + 1
+    s = env.step(s, jnp.ones(2))
+  assert float(s.terminated) == 1.0 and float(s.truncated) == 0.0
+
+
+def test_actions_are_clipped_and_scaled():
+  env = envs.PointEnv()
+  np.testing.assert_allclose(env.scale_action(jnp.array([5.0, -0.5])), [1.0, -0.5])
+
+
+@pytest.mark.mjx
+@pytest.mark.parametrize("name", envs.MJX_ENVS)
+def test_mjx_env_resets_and_steps_under_jit(name):
+  env = envs.load(name)
+  b = 2
+  keys = jax.random.split(jax.random.PRNGKey(0), b)
+
+  @jax.jit
+  def run(keys):
+    s = jax.vmap(env.reset)(keys)
+    a = jax.random.uniform(keys[0], (b, env.action_size), minval=-1, maxval=1)
+    s = jax.vmap(env.step)(s, a)
+    return jax.vmap(env.step)(s, -a)
+
+  s = run(keys)
+  assert s.obs.shape == (b, env.observation_size)
+  assert np.all(np.isfinite(s.obs)) and np.all(np.isfinite(s.reward))
+  np.testing.assert_array_equal(s.time, [2, 2])
+  low, high = envs.PAPER_SIZES[name][1], envs.PAPER_SIZES[name][2]
+  assert env.action_size == low
+  np.testing.assert_allclose(env.ctrl_high, high, rtol=1e-6)

@@ -1,0 +1,394 @@
+"""Vectorised fixed-width MCTS over sampled continuous actions (paper §3.1), in pure JAX.
+
+One decision for each of B environments: the root's K children are drawn from the policy, then S
+simulations each select a leaf edge by PUCT (Eq. 1), expand the node it leads to by drawing K
+actions from pi(.|s_leaf) and stepping all of them in one batched env call, and back the leaf's
+value up the path (Eq. 2). The played action is the most visited root child; mu_TS (Eq. 3) and
+sigma_TS are the visit-weighted mean and spread of the root's children, the targets of Eq. (8).
+
+Every simulation calls the env exactly once on the whole batch, unconditionally: B x K states with
+expand="all" (B x P x K with P parallel simulations), B x P with expand="lazy". Leaves that must
+not be expanded (terminal, truncated, dropped) are stepped too and their results are masked, since
+under vmap a `cond` would run both branches anyway. Tree bookkeeping is vmapped per tree
+(`tree.py`); the env and the networks see the whole batch. See docs/search.md for every choice
+the paper leaves open.
+
+Letters: B envs, S simulations, P parallel simulations, N = S + 1 nodes, K children per node,
+A action dims, O observation size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable
+
+import chex
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from tpo_jax import networks as networks_lib
+from tpo_jax import normalizer
+from tpo_jax import tree as tree_lib
+from tpo_jax.envs import Env, EnvState
+from tpo_jax.tree import Expansion, Tree
+
+PolicyFn = Callable[[jax.Array], tuple[jax.Array, jax.Array]]  # obs [..., O] -> mean, std [..., A]
+ValueFn = Callable[[jax.Array], jax.Array]  # obs [..., O] -> value [...]
+StepFn = Callable[[EnvState, jax.Array], EnvState]  # one unbatched env step
+
+_PRIORS = ("density", "uniform")
+_EXPANDS = ("all", "lazy")
+_STORAGES = ("edges", "nodes")
+_TEMPERATURE_MODES = ("threshold", "softmax", "greedy")
+
+
+@dataclasses.dataclass(frozen=True)
+class SearchConfig:
+  """Search settings; defaults are the paper's Table 2. Hashable, so usable as a static arg."""
+
+  num_simulations: int = 32  # S per decision
+  num_actions: int = 32  # K children sampled per node
+  c_puct: float = 3.0  # exploration constant of Eq. (1)
+  dirichlet_alpha: float = 1.75  # root noise eta ~ Dir(alpha)
+  dirichlet_weight: float = 0.5  # omega: root prior = (1 - omega) * p + omega * eta
+  discount: float = 0.99  # gamma of Eq. (2)
+  prior: str = "density"  # "density": softmax of log pi(a_k|s) over K; "uniform": 1/K
+  expand: str = "all"  # "all": step the K children at expansion; "lazy": step an edge on entry
+  state_storage: str = "edges"  # "edges": keep children states; "nodes": keep node states only
+  parallel_simulations: int = 1  # P leaves per round (virtual loss); 1 is paper-exact
+  virtual_loss: float = 1.0  # pending visits per in-flight simulation (P > 1 only)
+  temperature: float = 5.0  # tau: a move count for "threshold", a temperature for "softmax"
+  temperature_mode: str = "threshold"  # how the played action is chosen from the visits
+
+  def __post_init__(self):
+    def check(ok, message):
+      if not ok:
+        raise ValueError(f"SearchConfig: {message}")
+
+    check(self.num_simulations >= 1, f"num_simulations must be >= 1, got {self.num_simulations}")
+    check(self.num_actions >= 1, f"num_actions must be >= 1, got {self.num_actions}")
+    check(self.parallel_simulations >= 1, "parallel_simulations must be >= 1")
+    check(
+        self.num_simulations % self.parallel_simulations == 0,
+        f"num_simulations ({self.num_simulations}) must be a multiple of parallel_simulations "
+        f"({self.parallel_simulations})",
+    )
+    check(self.c_puct >= 0, f"c_puct must be >= 0, got {self.c_puct}")
+    check(self.dirichlet_alpha > 0, f"dirichlet_alpha must be > 0, got {self.dirichlet_alpha}")
+    check(0 <= self.dirichlet_weight <= 1, "dirichlet_weight must be in [0, 1]")
+    check(0 <= self.discount <= 1, f"discount must be in [0, 1], got {self.discount}")
+    check(self.virtual_loss >= 0, f"virtual_loss must be >= 0, got {self.virtual_loss}")
+    for name, valid in (
+        ("prior", _PRIORS),
+        ("expand", _EXPANDS),
+        ("state_storage", _STORAGES),
+        ("temperature_mode", _TEMPERATURE_MODES),
+    ):
+      value = getattr(self, name)
+      check(value in valid, f"unknown {name} {value!r}; valid: {', '.join(valid)}")
+    if self.temperature_mode == "softmax":
+      check(self.temperature > 0, "temperature must be > 0 for temperature_mode='softmax'")
+    else:
+      check(self.temperature >= 0, f"temperature must be >= 0, got {self.temperature}")
+
+  @property
+  def num_nodes(self) -> int:
+    return self.num_simulations + 1
+
+  @property
+  def num_rounds(self) -> int:
+    return self.num_simulations // self.parallel_simulations
+
+  @property
+  def lazy(self) -> bool:
+    return self.expand == "lazy"
+
+  @property
+  def stores_children(self) -> bool:
+    """Whether the tree keeps every stepped child's state (else one state per node)."""
+    return self.expand == "all" and self.state_storage == "edges"
+
+
+@struct.dataclass
+class SearchOutput:
+  """One decision per env, from the root's K children."""
+
+  action: jax.Array  # [B, A] the played action (a sampled child, unsquashed)
+  action_index: jax.Array  # [B] int32 its index in 0..K-1
+  mean: jax.Array  # [B, A] mu_TS of Eq. (3)
+  std: jax.Array  # [B, A] sigma_TS, visit-weighted std per dimension
+  root_value: jax.Array  # [B] sum_k N_k Q_k / sum_k N_k, the value of the tree policy
+  raw_value: jax.Array  # [B] v_phi(s_root)
+  visits: jax.Array  # [B, K] int32 N(s_root, a_k); sums to S (less any dropped collisions)
+  children_actions: jax.Array  # [B, K, A]
+  children_q: jax.Array  # [B, K] Q(s_root, a_k) of Eq. (2)
+  priors: jax.Array  # [B, K] root priors, Dirichlet noise included
+  dirichlet_noise: jax.Array  # [B, K] eta
+  tree: Tree  # the whole tree (for tests and diagnostics; dropped by jit when unused)
+
+
+def _step(step_fn: StepFn, states: EnvState, actions: jax.Array) -> EnvState:
+  """The one env call: step_fn vmapped over both leading axes ([B, M, ...] -> [B, M, ...])."""
+  return jax.vmap(jax.vmap(step_fn))(states, actions)
+
+
+def _sample(policy_fn: PolicyFn, obs: jax.Array, key: jax.Array, config: SearchConfig):
+  """K actions from pi(.|s) for every state obs [..., O] and their priors over the K samples."""
+  mean, std = policy_fn(obs)  # [..., A]
+  k = config.num_actions
+  noise = jax.random.normal(key, mean.shape[:-1] + (k, mean.shape[-1]))
+  actions = mean[..., None, :] + std[..., None, :] * noise  # [..., K, A]
+  if config.prior == "density":
+    log_prob = networks_lib.gaussian_log_prob(mean[..., None, :], std[..., None, :], actions)
+    priors = jax.nn.softmax(log_prob, axis=-1)
+  else:
+    priors = jnp.full(actions.shape[:-1], 1.0 / k)
+  return actions, priors
+
+
+def _expand_all(policy_fn, value_fn, step_fn, states: EnvState, key, config: SearchConfig):
+  """Draws K actions at each state ([B, M]) and steps them all in one call ([B, M*K]).
+
+  Returns the Expansion ([B, M, K]) and the children's states ([B, M, K, ...]).
+  """
+  b, m = states.obs.shape[:2]
+  k = config.num_actions
+  actions, priors = _sample(policy_fn, states.obs, key, config)
+  repeated = jax.tree.map(lambda x: jnp.repeat(x, k, axis=1), states)
+  flat = _step(step_fn, repeated, actions.reshape(b, m * k, -1))
+  children = jax.tree.map(lambda x: x.reshape((b, m, k) + x.shape[2:]), flat)
+  alive = 1.0 - children.terminated
+  expansion = Expansion(
+      actions=actions,
+      priors=priors,
+      rewards=children.reward,
+      discounts=config.discount * alive,
+      values=value_fn(children.obs) * alive,
+      done=children.done > 0,
+  )
+  return expansion, children
+
+
+def _gather(tree_of_arrays, *indices):
+  """x[b, i_bp, ...] for every leaf: indices [B, P] -> leaves [B, P, ...]."""
+  rows = jnp.arange(indices[0].shape[0])[:, None]
+  return jax.tree.map(lambda x: x[(rows,) + indices], tree_of_arrays)
+
+
+def _write_block(buffer, block, start):
+  """Writes block [B, P, ...] into buffer [B, N, ...] at nodes start..start+P-1."""
+  return jax.tree.map(
+      lambda x, y: jax.lax.dynamic_update_slice_in_dim(x, y.astype(x.dtype), start, axis=1),
+      buffer,
+      block,
+  )
+
+
+def _apply_round(tree: Tree, first, node, action, leaf_value, edge, expansion, create, valid, lazy):
+  """For one tree: adds the round's new nodes first + p and backs up its P simulations in order.
+
+  Args: node, action, leaf_value, create, valid [P]; edge (reward, discount, value, done) [P] is
+  what stepping the leaf edge revealed (expand="lazy" only); expansion [P, K, ...].
+  """
+
+  def body(p, tree):
+    if lazy:
+      first_visit = valid[p] & (tree.children_visits[node[p], action[p]] == 0)
+      reward, discount, value, done = (x[p] for x in edge)
+      tree = tree_lib.set_edge(tree, node[p], action[p], reward, discount, value, done, first_visit)
+    expansion_p = jax.tree.map(lambda x: x[p], expansion)
+    tree = tree_lib.add_node(
+        tree, first + p, node[p], action[p], leaf_value[p], expansion_p, create[p]
+    )
+    return tree_lib.backup(tree, node[p], action[p], leaf_value[p], valid[p])
+
+  return jax.lax.fori_loop(0, node.shape[0], body, tree)
+
+
+def _select_round(tree: Tree, config: SearchConfig):
+  """For one tree: P leaf edges, each selected with the previous ones pending. [P] each."""
+
+  def body(pending, _):
+    pending, node, action, collision = tree_lib.select(
+        tree, pending, config.c_puct, config.virtual_loss, config.lazy
+    )
+    return pending, (node, action, collision)
+
+  pending = jnp.zeros(tree.children_index.shape, jnp.int32)
+  _, leaves = jax.lax.scan(body, pending, None, length=config.parallel_simulations)
+  return leaves
+
+
+def _simulate(policy_fn, value_fn, step_fn, config: SearchConfig, rnd, carry):
+  """One round of P simulations on every tree: select, step once, expand, back up."""
+  tree, key = carry
+  key, key_expand = jax.random.split(key)
+  first = 1 + rnd * config.parallel_simulations
+  node, action, collision = jax.vmap(functools.partial(_select_round, config=config))(tree)
+  valid = ~collision  # [B, P]
+  leaf_action = _gather(tree.children_actions, node, action)  # [B, P, A]
+  known_value = _gather(tree.children_values, node, action)
+  if config.lazy:
+    # Step only the entered edge. A revisited terminal/truncated edge steps too (masked).
+    child = _step(step_fn, _gather(tree.states, node), leaf_action)
+    alive = 1.0 - child.terminated
+    value = value_fn(child.obs) * alive
+    first_visit = _gather(tree.children_visits, node, action) == 0
+    leaf_value = jnp.where(first_visit, value, known_value)
+    done = child.done > 0
+    create = valid & first_visit & ~done
+    actions, priors = _sample(policy_fn, child.obs, key_expand, config)
+    zeros = jnp.zeros(priors.shape)
+    expansion = Expansion(actions, priors, zeros, zeros, zeros, zeros > 0)
+    edge = (child.reward, config.discount * alive, value, done)
+    new_states = child
+  else:
+    if config.stores_children:
+      leaf = _gather(tree.states, node, action)
+    else:  # Re-derive the leaf's state from its parent's: one more (B x P) env call.
+      leaf = _step(step_fn, _gather(tree.states, node), leaf_action)
+    expansion, children = _expand_all(policy_fn, value_fn, step_fn, leaf, key_expand, config)
+    leaf_value = known_value
+    create = valid & ~_gather(tree.children_done, node, action)
+    edge = (leaf_value,) * 4  # unused
+    new_states = children if config.stores_children else leaf
+  # Slots of simulations that create no node get states too; nothing ever reads them.
+  tree = tree.replace(states=_write_block(tree.states, new_states, first))
+  apply = functools.partial(_apply_round, lazy=config.lazy)
+  tree = jax.vmap(apply, in_axes=(0, None, 0, 0, 0, 0, 0, 0, 0))(
+      tree, first, node, action, leaf_value, edge, expansion, create, valid
+  )
+  return tree, key
+
+
+def _init_tree(policy_fn, value_fn, step_fn, root: EnvState, key, config: SearchConfig):
+  """A tree holding the root alone: K sampled children with Dirichlet noise on their priors."""
+  key_sample, key_noise = jax.random.split(key)
+  batch_size, n = root.obs.shape[0], config.num_nodes
+  k = config.num_actions
+  states = jax.tree.map(lambda x: x[:, None], root)  # [B, 1, ...]
+  if config.lazy:
+    actions, priors = _sample(policy_fn, states.obs, key_sample, config)
+    zeros = jnp.zeros(priors.shape)
+    expansion = Expansion(actions, priors, zeros, zeros, zeros, zeros > 0)
+  else:
+    expansion, children = _expand_all(policy_fn, value_fn, step_fn, states, key_sample, config)
+    if config.stores_children:
+      states = children  # [B, 1, K, ...]
+  noise = jax.random.dirichlet(key_noise, jnp.full((k,), config.dirichlet_alpha), (batch_size,))
+  w = config.dirichlet_weight
+  expansion = expansion.replace(priors=(1 - w) * expansion.priors + w * noise[:, None])
+  buffer = jax.tree.map(lambda x: jnp.zeros((batch_size, n) + x.shape[2:], x.dtype), states)
+  action_size = expansion.actions.shape[-1]
+  tree = tree_lib.empty(batch_size, n, k, action_size, _write_block(buffer, states, 0))
+  raw_value = value_fn(root.obs)  # [B]
+  add_root = functools.partial(
+      tree_lib.add_node, index=Tree.ROOT_INDEX, parent=Tree.NO_PARENT, action=0, create=True
+  )
+  root_expansion = jax.tree.map(lambda x: x[:, 0], expansion)
+  tree = jax.vmap(lambda t, v, e: add_root(t, raw_value=v, expansion=e))(
+      tree, raw_value, root_expansion
+  )
+  return tree, noise
+
+
+def _decide(tree: Tree, root_time: jax.Array, key: jax.Array, config: SearchConfig):
+  """The played child: most visits, ties broken by Q + U; sampled while the temperature says so.
+
+  threshold: sample k with probability N_k / N while the episode's time is < tau, else argmax.
+  softmax:   sample k with probability N_k^(1/tau) / sum_b N_b^(1/tau).
+  greedy:    argmax always.
+  Returns (index [B], Q [B, K]).
+  """
+  root = jnp.full(root_time.shape, Tree.ROOT_INDEX)
+  q = jax.vmap(functools.partial(tree_lib.qvalues, lazy=config.lazy))(tree, root)
+  pending = jnp.zeros(tree.children_index.shape, jnp.int32)
+  scores = jax.vmap(
+      lambda t, n, p: tree_lib.puct_scores(t, n, p, config.c_puct, 0.0, config.lazy)
+  )(tree, root, pending)
+  visits = tree.children_visits[:, Tree.ROOT_INDEX]  # [B, K]
+  most = visits == jnp.max(visits, axis=-1, keepdims=True)
+  greedy = jnp.argmax(jnp.where(most, scores, -jnp.inf), axis=-1)
+  if config.temperature_mode == "greedy":
+    return greedy, q
+  log_visits = jnp.log(visits.astype(jnp.float32))
+  if config.temperature_mode == "softmax":
+    return jax.random.categorical(key, log_visits / config.temperature), q
+  sampled = jax.random.categorical(key, log_visits)
+  return jnp.where(root_time < config.temperature, sampled, greedy), q
+
+
+def search(
+    policy_fn: PolicyFn,
+    value_fn: ValueFn,
+    step_fn: StepFn,
+    root: EnvState,
+    key: jax.Array,
+    config: SearchConfig,
+) -> SearchOutput:
+  """Runs one search per env of the batch `root` ([B] leaves) and picks an action for each.
+
+  Args:
+    policy_fn: raw observations [..., O] -> (mean, std) [..., A] of the Gaussian pi(.|s).
+    value_fn: raw observations [..., O] -> v(s) [...].
+    step_fn: the unbatched `Env.step`; it is called once per round on the whole batch.
+    root: EnvState with leaves [B, ...]; it should not be done (no auto-reset happens here).
+    key: PRNG key.
+    config: static settings.
+  Returns:
+    SearchOutput, shapes in its fields.
+  """
+  chex.assert_rank(root.obs, 2)
+  key_init, key_loop, key_decide = jax.random.split(key, 3)
+  tree, noise = _init_tree(policy_fn, value_fn, step_fn, root, key_init, config)
+  simulate = functools.partial(_simulate, policy_fn, value_fn, step_fn, config)
+  tree, _ = jax.lax.fori_loop(0, config.num_rounds, simulate, (tree, key_loop))
+
+  index, q = _decide(tree, root.time, key_decide, config)
+  visits = tree.children_visits[:, Tree.ROOT_INDEX]
+  weights = visits / jnp.maximum(jnp.sum(visits, axis=-1, keepdims=True), 1)
+  mean, std = tree_lib.root_statistics(tree)
+  actions = tree.children_actions[:, Tree.ROOT_INDEX]  # [B, K, A]
+  batch = jnp.arange(actions.shape[0])
+  output = SearchOutput(
+      action=actions[batch, index],
+      action_index=index.astype(jnp.int32),
+      mean=mean,
+      std=std,
+      root_value=jnp.sum(weights * q, axis=-1),
+      raw_value=tree.node_raw_values[:, Tree.ROOT_INDEX],
+      visits=visits,
+      children_actions=actions,
+      children_q=q,
+      priors=tree.children_priors[:, Tree.ROOT_INDEX],
+      dirichlet_noise=noise,
+      tree=tree,
+  )
+  chex.assert_shape(output.mean, root.obs.shape[:1] + actions.shape[-1:])
+  return output
+
+
+def make_search_fn(env: Env, networks: networks_lib.Networks, config: SearchConfig):
+  """Binds `search` to an env and the networks (which see normalised observations).
+
+  Returns search_fn(params, obs_stats, root [B], key) -> SearchOutput, pure and not jitted (jit
+  it, or call it inside a jitted rollout).
+  """
+
+  def search_fn(
+      params: networks_lib.Params,
+      obs_stats: normalizer.RunningStats,
+      root: EnvState,
+      key: jax.Array,
+  ) -> SearchOutput:
+    def policy_fn(obs):
+      return networks.policy(params, normalizer.normalize(obs_stats, obs))
+
+    def value_fn(obs):
+      return networks.value(params, normalizer.normalize(obs_stats, obs))
+
+    return search(policy_fn, value_fn, env.step, root, key, config)
+
+  return search_fn
