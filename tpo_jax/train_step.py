@@ -161,7 +161,8 @@ def make_train_step(
     # The normaliser learns from this rollout's raw observations after the update, so every
     # sample of an iteration is seen through the same statistics.
     obs_stats = normalizer.update(state.obs_stats, transitions.raw_obs)
-    metrics = {**metrics, **rollout_lib.episode_metrics(episodes)}
+    metrics = {**metrics, **rollout_lib.episode_metrics(episodes),
+               "sgd/params_norm": optax.tree_utils.tree_l2_norm(params)}
     new = state.replace(
         params=params, opt_state=opt_state, obs_stats=obs_stats, env_state=env_state,
         episodes=episodes, replay=replay, key=key, iteration=state.iteration + 1,
