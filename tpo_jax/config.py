@@ -57,10 +57,12 @@ class Config:
   dirichlet_alpha: float = 1.75
   dirichlet_weight: float = 0.5
   temperature: float = 5.0
-  temperature_mode: str = "moves"
+  temperature_mode: str = "threshold"
   prior: str = "density"
   expand: str = "all"
+  state_storage: str = "edges"
   parallel_simulations: int = 1
+  virtual_loss: float = 1.0
   # Host loop.
   num_evals: int = 1  # deterministic evaluations spread over the run, plus one at the end
   num_eval_envs: int = 16
@@ -202,7 +204,8 @@ def load_file(path: str) -> dict[str, Any]:
 
 
 _CHOICES = {
-    "temperature_mode": ("moves", "softmax", "greedy"),
+    "temperature_mode": ("threshold", "softmax", "greedy"),
+    "state_storage": ("edges", "nodes"),
     "prior": ("density", "uniform"),
     "expand": ("all", "lazy"),
 }

@@ -89,6 +89,8 @@ def search_config(config: config_lib.Config):
       prior=config.prior,
       expand=config.expand,
       parallel_simulations=config.parallel_simulations,
+      virtual_loss=config.virtual_loss,
+      state_storage=config.state_storage,
       temperature=config.temperature,
       temperature_mode=config.temperature_mode,
   )
@@ -201,8 +203,9 @@ def make_train_step(
 
     def act(key_act, obs, env_state):
       out = search_fn(params, obs_stats, env_state, key_act)
-      return out.action, {"mu": out.mu, "sigma": out.sigma, "root_value": out.root_value,
-                          "chosen_visits": out.chosen_visits}
+      chosen = jnp.take_along_axis(out.visits, out.action_index[:, None], axis=1)[:, 0]
+      return out.action, {"mu": out.mean, "sigma": out.std, "root_value": out.root_value,
+                          "chosen_visits": chosen.astype(jnp.float32)}
 
     env_state, episodes, tr, metrics = rollout_lib.rollout(
         env, act, _value_fn(params), obs_stats, state.env_state, state.episodes,
