@@ -76,3 +76,63 @@ def test_phases_validated():
   c = _point_config()
   with pytest.raises(ValueError, match="phases"):
     train_step.make_train_step(c, envs.load("point"), ("sac",))
+
+
+# ---- Phase 2: TPO -------------------------------------------------------------------------------
+
+
+def _tpo_config(**overrides):
+  return _point_config(num_simulations=8, num_actions=8, **overrides)
+
+
+def test_phase_switches_at_rho():
+  from tpo_jax import train as train_cli
+
+  c = _tpo_config(total_steps=16 * 16 * 10, switch_ratio=0.3)
+  assert c.num_iterations == 10 and c.switch_iteration == 3
+  flags = [train_cli._uses_search(("ppo", "tpo"), i, c.switch_iteration) for i in range(10)]
+  assert flags == [False] * 3 + [True] * 7  # Algorithm 1: iteration <= ρ·N is PPO (1-based)
+  assert not any(train_cli._uses_search(("ppo",), i, 3) for i in range(10))
+  assert all(train_cli._uses_search(("tpo",), i, 3) for i in range(10))
+  # And the jitted step really runs the branch it is told to.
+  _, history = _run(c, phases=("ppo", "tpo"), iterations=5)
+  assert [float(m["train/phase_tpo"]) for m in history] == [0, 0, 0, 1, 1]
+  assert all(float(m["tpo/policy_loss"]) == 0.0 for m in history[:3])
+  assert all(float(m["tpo/policy_loss"]) > 0.0 for m in history[3:])
+  assert all(float(m["search/chosen_visits"]) >= 1.0 for m in history[3:])
+
+
+def test_combined_step_traced_once_per_phase_configuration():
+  c = _tpo_config(total_steps=16 * 16 * 4)
+  env = envs.load("point", c.episode_length)
+  init_fn, step_fn = train_step.make_train_step(c, env, ("ppo", "tpo"))
+  step_fn = jax.jit(chex.assert_max_traces(step_fn, n=1))
+  state = jax.jit(init_fn)(jax.random.PRNGKey(0))
+  for use_search in (False, True, False, True):  # switching phase does not retrace
+    state, _ = step_fn(state, jnp.asarray(use_search))
+  chex.clear_trace_counter()
+
+
+def test_tpo_improves_on_the_ppo_checkpoint_it_starts_from():
+  from tpo_jax import rollout
+
+  c = _tpo_config(total_steps=16 * 16 * 12, switch_ratio=0.5)
+  env = envs.load("point", c.episode_length)
+  init_fn, step_fn = train_step.make_train_step(c, env, ("ppo", "tpo"))
+  step_fn = jax.jit(step_fn)
+  nets = train_step.make_networks(c, env)
+
+  @jax.jit
+  def eval_return(state):
+    act = lambda k, obs, s: (nets.policy(state.params, obs)[0], {})
+    return rollout.evaluate(env, act, state.obs_stats, jax.random.PRNGKey(99), 32)["eval/return"]
+
+  state = jax.jit(init_fn)(jax.random.PRNGKey(0))
+  for _ in range(c.switch_iteration):  # a lightly trained PPO policy: the "checkpoint"
+    state, _ = step_fn(state, jnp.asarray(False))
+  before = float(eval_return(state))
+  for _ in range(c.switch_iteration, c.num_iterations):
+    state, _ = step_fn(state, jnp.asarray(True))
+  after = float(eval_return(state))
+  # Measured: about -0.99 -> -0.51 (the optimum is about -0.3 per 50-step episode).
+  assert after > before + 0.3, (before, after)
