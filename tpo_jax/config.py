@@ -64,7 +64,7 @@ class Config:
   parallel_simulations: int = 1
   virtual_loss: float = 1.0
   # Host loop.
-  num_evals: int = 1  # deterministic evaluations spread over the run, plus one at the end
+  num_evals: int = 2  # deterministic evaluations, evenly spaced, the last at the end (0: none)
   num_eval_envs: int = 16
   checkpoint_every: int = 50  # iterations
   max_to_keep: int = 3

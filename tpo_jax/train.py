@@ -186,8 +186,8 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restor
 
   start = int(np.max(jax.device_get(state.iteration)))
   end = config.num_iterations
-  eval_at = {int(round(end * (i + 1) / (config.num_evals + 1))) for i in range(config.num_evals)}
-  eval_at.add(end)
+  # num_evals evaluations, evenly spaced, the last one at the end of the run.
+  eval_at = {int(round(end * (i + 1) / config.num_evals)) for i in range(config.num_evals)}
   bar = None
   if progress:
     from tqdm import tqdm
@@ -206,8 +206,10 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restor
     # ---- the pure part ends here: below, Python only loops, logs and saves ----
     for it in range(start, end):
       use_search = jnp.asarray(_uses_search(phases, it, config.switch_iteration))
+      tick = time.time()
       state, metrics = step_fn(state, use_search)
       metrics = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
+      seconds = time.time() - tick
       env_steps = int(np.max(jax.device_get(state.env_steps)))
       if steps_start is None:  # the first iteration includes the compile
         sps_start, steps_start = time.time(), env_steps
@@ -215,6 +217,7 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restor
       row = {k: float(np.mean(v)) for k, v in metrics.items()}
       row["train/sps"] = sps
       row["train/iteration"] = it + 1
+      row["train/iteration_seconds"] = seconds
       if not all(math.isfinite(row.get(k, 0.0)) for k in row if k.startswith(("ppo/", "tpo/",
                                                                                "sgd/"))):
         bad = [k for k in row if k.startswith(("ppo/", "tpo/", "sgd/"))
