@@ -10,6 +10,8 @@ ENV     ?= ant
 PRESET  ?= paper
 MODE    ?= $(if $(RESTORE),tpo,pair)
 ARGS    ?=
+SPEC    ?= experiments/table3.json
+RESULTS ?= $(wildcard experiments/results/*)
 
 .PHONY: train test lint eval sweep report tensorboard bench-ppo bench-search clean
 
@@ -28,6 +30,12 @@ test: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check tpo_jax tests benchmarks
+
+sweep: $(STAMP)
+	$(BIN)/python -m tpo_jax.sweep run $(SPEC) $(ARGS)
+
+report: $(STAMP)
+	$(BIN)/python -m tpo_jax.sweep report $(RESULTS)
 
 bench-ppo: $(STAMP)
 	$(BIN)/python benchmarks/bench_ppo.py --env $(ENV) $(ARGS)

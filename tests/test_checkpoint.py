@@ -140,10 +140,12 @@ def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
   assert meta_a["iteration"] == meta_b["iteration"] == 60
   for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
     np.testing.assert_array_equal(x, y)  # bit for bit
+  rows = [json.loads(line) for line in open(tmp_path / "killed" / "metrics.jsonl")]
+  assert [r["train/iteration"] for r in rows] == list(range(1, 61))  # no duplicated rows
   fa = json.load(open(tmp_path / "full" / "final_metrics.json"))
   fb = json.load(open(tmp_path / "killed" / "final_metrics.json"))
   for k in fa:
-    if k != "train/sps":
+    if k not in ("train/sps", "train/iteration_seconds"):
       assert fa[k] == fb[k], k
 
 

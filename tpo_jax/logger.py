@@ -19,9 +19,13 @@ def _scalar(value: Any) -> float:
 class MetricsWriter:
   """Appends one row per call to `metrics.jsonl` and `metrics.csv`, and to TensorBoard."""
 
-  def __init__(self, run_dir: str, tensorboard: bool = True):
+  def __init__(self, run_dir: str, tensorboard: bool = True, keep_until: int | None = None):
+    """`keep_until`: drop earlier rows past this env step (a resumed run logs them again)."""
     os.makedirs(run_dir, exist_ok=True)
     self.run_dir = run_dir
+    if keep_until is not None:
+      _truncate(os.path.join(run_dir, "metrics.jsonl"), os.path.join(run_dir, "metrics.csv"),
+                keep_until)
     self._jsonl = open(os.path.join(run_dir, "metrics.jsonl"), "a")
     self._csv_path = os.path.join(run_dir, "metrics.csv")
     self._csv_fields: list[str] | None = None
@@ -57,6 +61,23 @@ class MetricsWriter:
       self._csv.close()
     if self._tb is not None:
       self._tb.close()
+
+
+def _truncate(jsonl_path: str, csv_path: str, keep_until: int) -> None:
+  if os.path.exists(jsonl_path):
+    rows = [r for r in read_jsonl(jsonl_path) if r.get("env_steps", 0) <= keep_until]
+    with open(jsonl_path, "w") as f:
+      f.writelines(json.dumps(r) + "\n" for r in rows)
+  if os.path.exists(csv_path):
+    with open(csv_path, newline="") as f:
+      reader = csv.DictReader(f)
+      fields, rows = reader.fieldnames, [r for r in reader
+                                         if float(r.get("env_steps") or 0) <= keep_until]
+    with open(csv_path, "w", newline="") as f:
+      if fields:
+        writer = csv.DictWriter(f, fields)
+        writer.writeheader()
+        writer.writerows(rows)
 
 
 def read_jsonl(path: str) -> list[dict]:

@@ -112,6 +112,18 @@ def _enable_compilation_cache() -> None:
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 
 
+def _host_row(metrics: dict, seeds: int) -> dict:
+  """Host floats: the mean over seeds, and with several seeds each seed's returns too."""
+  import numpy as np
+
+  row = {k: float(np.mean(v)) for k, v in metrics.items()}
+  if seeds > 1:
+    for k in ("train/return", "eval/return"):
+      if k in metrics:
+        row.update({f"{k}/seed{i}": float(v) for i, v in enumerate(np.ravel(metrics[k]))})
+  return row
+
+
 def _uses_search(phases, iteration: int, switch_iteration: int) -> bool:
   """Algorithm 1, line 2: iteration i (0-based) is a TPO iteration iff i >= ρ·N."""
   if "tpo" not in phases:
@@ -162,7 +174,9 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restor
   if source:
     state, _ = checkpoint_lib.restore(source, state, expected)
   checkpointer = checkpoint_lib.Checkpointer(ckpt_dir, config.max_to_keep, keep_steps)
-  writer = logger.MetricsWriter(run_dir)
+  start = int(np.max(jax.device_get(state.iteration)))
+  # Rows logged after the checkpoint we continue from are dropped: they will be logged again.
+  writer = logger.MetricsWriter(run_dir, keep_until=int(np.max(jax.device_get(state.env_steps))))
   meta = {**expected, "config": config.to_dict(), "phases": list(phases)}
 
   def save(st, it):
@@ -184,7 +198,6 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restor
     key = jax.random.split(key, seeds) if seeds > 1 else key
     return policy_mean_fn(st.params, st.obs_stats, key)
 
-  start = int(np.max(jax.device_get(state.iteration)))
   end = config.num_iterations
   # num_evals evaluations, evenly spaced, the last one at the end of the run.
   eval_at = {int(round(end * (i + 1) / config.num_evals)) for i in range(config.num_evals)}
@@ -200,7 +213,8 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restor
     interrupted["flag"] = True
 
   old_handler = signal.signal(signal.SIGINT, on_sigint)
-  last = {}
+  final_path = os.path.join(run_dir, "final_metrics.json")
+  last = json.load(open(final_path)) if os.path.exists(final_path) else {}
   sps_start, steps_start = time.time(), None
   try:
     # ---- the pure part ends here: below, Python only loops, logs and saves ----
@@ -214,7 +228,7 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restor
       if steps_start is None:  # the first iteration includes the compile
         sps_start, steps_start = time.time(), env_steps
       sps = (env_steps - steps_start) / max(time.time() - sps_start, 1e-9)
-      row = {k: float(np.mean(v)) for k, v in metrics.items()}
+      row = _host_row(metrics, seeds)
       row["train/sps"] = sps
       row["train/iteration"] = it + 1
       row["train/iteration_seconds"] = seconds
@@ -225,7 +239,7 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restor
         raise NonFiniteError(f"non-finite {', '.join(bad)} at iteration {it + 1}; the last good "
                              f"checkpoint is kept in {ckpt_dir}")
       if it + 1 in eval_at:
-        row.update({k: float(np.mean(v)) for k, v in jax.device_get(evaluate(state)).items()})
+        row.update(_host_row(jax.device_get(evaluate(state)), seeds))
       writer.write(env_steps, row)
       last = row
       if bar is not None:
@@ -244,7 +258,7 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restor
       bar.close()
     writer.close()
     checkpointer.close()
-  with open(os.path.join(run_dir, "final_metrics.json"), "w") as f:
+  with open(final_path, "w") as f:
     json.dump(last, f, indent=2)
   return last
 
@@ -253,19 +267,23 @@ def run_pair(config, run_dir, progress=True) -> dict:
   """PPO to the full budget, then TPO from PPO's checkpoint at the switch iteration."""
   ppo_dir, tpo_dir = os.path.join(run_dir, "ppo"), os.path.join(run_dir, "tpo")
   switch = config.switch_iteration
-  if os.path.isdir(os.path.join(ppo_dir, "checkpoints", str(config.num_iterations))):
+  ppo_done = os.path.exists(os.path.join(ppo_dir, "final_metrics.json")) and (
+      checkpoint_lib.latest_complete(os.path.join(ppo_dir, "checkpoints")) == config.num_iterations)
+  if ppo_done:
     print(f"PPO branch already complete in {ppo_dir}")
     ppo = json.load(open(os.path.join(ppo_dir, "final_metrics.json")))
   else:
-    print(f"PPO branch: {config.num_iterations} iterations -> {ppo_dir}")
     resume_ppo = checkpoint_lib.latest_complete(os.path.join(ppo_dir, "checkpoints")) is not None
+    print(f"PPO branch: {config.num_iterations} iterations -> {ppo_dir}"
+          + (" (resuming)" if resume_ppo else ""))
     os.makedirs(ppo_dir, exist_ok=True)
     ppo = train(config, ppo_dir, ("ppo",), resume=resume_ppo, progress=progress,
                 keep_steps=(switch,))
   os.makedirs(tpo_dir, exist_ok=True)
   resume_tpo = checkpoint_lib.latest_complete(os.path.join(tpo_dir, "checkpoints")) is not None
   source = os.path.join(ppo_dir, "checkpoints", str(switch))
-  print(f"TPO branch: from {source}, iterations {switch}..{config.num_iterations} -> {tpo_dir}")
+  origin = "resuming its own checkpoint" if resume_tpo else f"from {source}"
+  print(f"TPO branch: {origin}, iterations {switch}..{config.num_iterations} -> {tpo_dir}")
   tpo = train(config, tpo_dir, ("tpo",), restore=None if resume_tpo else source,
               resume=resume_tpo, progress=progress)
   summary = {"ppo": ppo, "tpo": tpo, "switch_iteration": switch}

@@ -96,6 +96,10 @@ def search_config(config: config_lib.Config):
   )
 
 
+def _global_norm(tree) -> jax.Array:
+  return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(tree)))
+
+
 def _sgd(loss_fn, optimizer, params, opt_state, data, key, num_epochs, minibatch_size):
   """num_epochs passes over `data` (leaves [N, ...]) in shuffled minibatches of minibatch_size."""
   num_samples = jax.tree.leaves(data)[0].shape[0]
@@ -104,7 +108,7 @@ def _sgd(loss_fn, optimizer, params, opt_state, data, key, num_epochs, minibatch
   def one_minibatch(carry, minibatch):
     params, opt_state = carry
     grads, metrics = jax.grad(loss_fn, has_aux=True)(params, minibatch)
-    metrics["sgd/grad_norm"] = optax.tree_utils.tree_l2_norm(grads)
+    metrics["sgd/grad_norm"] = _global_norm(grads)
     updates, opt_state = optimizer.update(grads, opt_state, params)
     return (optax.apply_updates(params, updates), opt_state), metrics
 
@@ -164,7 +168,7 @@ def make_train_step(
     # sample of an iteration is seen through the same statistics.
     obs_stats = normalizer.update(state.obs_stats, transitions.raw_obs)
     metrics = {**metrics, **rollout_lib.episode_metrics(episodes),
-               "sgd/params_norm": optax.tree_utils.tree_l2_norm(params)}
+               "sgd/params_norm": _global_norm(params)}
     new = state.replace(
         params=params, opt_state=opt_state, obs_stats=obs_stats, env_state=env_state,
         episodes=episodes, replay=replay, key=key, iteration=state.iteration + 1,

@@ -1,0 +1,522 @@
+"""A sweep's figures and tables, from its saved results alone: nothing is rerun.
+
+    python -m tpo_jax.sweep report experiments/results/table3      (make report: every sweep)
+
+Reads every `run.json` under the results folder (with the run's metrics.jsonl and
+final_metrics.json beside it) and writes into `<results>/report/`:
+
+  curves.png             Figure 2's layout: average return of the last 100 training episodes
+                         (`train/return`) against env steps, mean ± std over seeds, PPO vs TPO,
+                         the switch point ρ·N as a vertical line; one panel per env. A sweep with
+                         axes gets one `curves_<point>.png` per grid point.
+  ablation.png           Figures 3-5's layout (sweeps with axes): one panel per env, one TPO line
+                         per grid point, PPO (pair mode) as a grey reference.
+  table3.md              Table 3's layout (min, avg, max over seeds of the final return, PPO, TPO
+                         and Δ) beside the paper's numbers, then aggregate statistics: IQM with
+                         stratified-bootstrap 95% CIs and the probability of improvement.
+  report.json            the same numbers, for scripts.
+
+A run still in progress shows in the curves; only finished runs count in the tables.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import os
+import warnings
+
+import numpy as np
+
+from tpo_jax import config as config_lib
+
+RETURN_KEY = "train/return"
+ALGOS = ("ppo", "tpo")
+BOOTSTRAP_REPS = 2000
+# Axis names as the paper writes them, for legends.
+SYMBOLS = {"switch_ratio": "ρ", "num_actions": "K", "num_simulations": "S"}
+
+# Table 3 of the paper (Gym v2, 4M steps, 5 seeds), as printed:
+# env: (min PPO, min TPO, min Δ, avg PPO, avg TPO, avg Δ, max PPO, max TPO, max Δ).
+PAPER_TABLE3 = {
+    "ant": (1722.75, 4455.57, 2732.81, 1873.85, 4777.06, 2903.21, 2022.08, 5011.08, 2989.0),
+    "halfcheetah": (1658.70, 1788.77, 130.06, 2530.81, 3949.05, 1418.24, 5049.07, 6734.45,
+                    1685.38),
+    "hopper": (1744.24, 2205.47, 461.22, 1937.82, 3196.14, 1258.32, 2051.89, 3613.36, 1561.47),
+    "humanoid": (4269.44, 5391.43, 1121.99, 4439.58, 5460.93, 1021.35, 4609.72, 5530.43,
+                 920.71),
+    "swimmer": (109.91, 119.48, 9.57, 113.74, 120.81, 7.07, 116.74, 122.39, 5.65),
+    "walker2d": (3605.27, 3788.83, 183.56, 3942.57, 4092.21, 149.63, 4155.37, 4667.64, 512.27),
+}
+PAPER_NAMES = {"ant": "Ant-v2", "halfcheetah": "HalfCheetah-v2", "hopper": "Hopper-v2",
+               "humanoid": "Humanoid-v2", "swimmer": "Swimmer-v2", "walker2d": "Walker2d-v2"}
+PAPER_PPO_AVG = {env: row[3] for env, row in PAPER_TABLE3.items()}
+
+
+class ReportError(ValueError):
+  """Results that cannot be reported; one line for the user."""
+
+
+# ------------------------------------------------------------------------------------------------
+# Statistics (numpy only; the estimators of Agarwal et al. 2021, "rliable").
+
+
+def iqm(scores: np.ndarray, axis: int = -1) -> np.ndarray:
+  """Interquartile mean: the mean of the middle 50%, as scipy's trim_mean(scores, 0.25)."""
+  x = np.sort(scores, axis=axis)
+  n = x.shape[axis]
+  cut = int(0.25 * n)
+  return np.take(x, np.arange(cut, n - cut), axis=axis).mean(axis=axis)
+
+
+def bootstrap_ci(groups: list[np.ndarray], statistic, reps: int = BOOTSTRAP_REPS, seed: int = 0,
+                 level: float = 0.95) -> tuple[float, float, float]:
+  """(point, low, high): a percentile CI from a stratified bootstrap.
+
+  Each group (one env's seeds; for a comparison, one algorithm's) is resampled with replacement
+  on its own, so every resample keeps the same number of runs per env. `statistic` maps a list
+  of [R, n_g] arrays (R resamples) to [R].
+  """
+  rng = np.random.default_rng(seed)
+  samples = [g[rng.integers(0, len(g), (reps, len(g)))] for g in groups]
+  stats = statistic(samples)
+  tail = 100 * (1 - level) / 2
+  low, high = np.percentile(stats, [tail, 100 - tail])
+  return float(statistic([g[None] for g in groups])[0]), float(low), float(high)
+
+
+def pooled_iqm(samples: list[np.ndarray]) -> np.ndarray:
+  return iqm(np.concatenate(samples, axis=1), axis=1)
+
+
+def pooled_mean(samples: list[np.ndarray]) -> np.ndarray:
+  return np.concatenate(samples, axis=1).mean(axis=1)
+
+
+def probability_of_improvement(samples: list[np.ndarray]) -> np.ndarray:
+  """P(X > Y) (ties count half), averaged over envs; samples are [x_env1.., y_env1..]."""
+  half = len(samples) // 2
+  per_env = [(x[:, :, None] > y[:, None, :]).mean((1, 2))
+             + 0.5 * (x[:, :, None] == y[:, None, :]).mean((1, 2))
+             for x, y in zip(samples[:half], samples[half:], strict=True)]
+  return np.mean(per_env, axis=0)
+
+
+# ------------------------------------------------------------------------------------------------
+# Loading.
+
+
+@dataclasses.dataclass
+class Result:
+  """One seed of one grid point: its curves and final returns per algorithm."""
+
+  env: str
+  label: str  # the grid point, as its folder is named
+  point: dict
+  seed: str
+  mode: str
+  config: config_lib.Config
+  device: str
+  curves: dict  # algo -> (env_steps [R], train/return [R])
+  finals: dict  # algo -> final train/return, for finished branches only
+
+  @property
+  def switch_steps(self) -> int:
+    return self.config.switch_iteration * self.config.horizon
+
+
+def _rows(path: str) -> list[dict]:
+  """metrics.jsonl rows by env_steps; a row logged twice (a resume re-ran it) keeps the last."""
+  if not os.path.isfile(path):
+    return []
+  from tpo_jax import logger
+
+  by_step = {row["env_steps"]: row for row in logger.read_jsonl(path)}
+  return [by_step[s] for s in sorted(by_step)]
+
+
+def _curve(rows: list[dict], key: str) -> tuple[np.ndarray, np.ndarray]:
+  steps = np.array([r["env_steps"] for r in rows], dtype=np.int64)
+  values = np.array([np.nan if r.get(key) is None else r[key] for r in rows], dtype=np.float64)
+  return steps, values
+
+
+def _final(path: str, key: str) -> float | None:
+  if not os.path.isfile(path):
+    return None
+  with open(path) as f:
+    value = json.load(f).get(key)
+  return None if value is None or not math.isfinite(value) else float(value)
+
+
+def _config(saved: dict) -> config_lib.Config:
+  """The run's config; one saved before a Config change is read as it is, unvalidated."""
+  try:
+    return config_lib.from_dict(saved)
+  except config_lib.ConfigError:
+    fields = {f.name for f in dataclasses.fields(config_lib.Config)}
+    return dataclasses.replace(config_lib.BASE, **{k: v for k, v in saved.items() if k in fields})
+
+
+def load_results(results_dir: str) -> list[Result]:
+  """Every seed of every run recorded under `results_dir`."""
+  if not os.path.isdir(results_dir):
+    raise ReportError(f"results folder {results_dir} does not exist")
+  results = []
+  for root, dirs, files in os.walk(results_dir):
+    dirs[:] = sorted(d for d in dirs if d not in ("report", "checkpoints", "tb"))
+    if "run.json" not in files:
+      continue
+    with open(os.path.join(root, "run.json")) as f:
+      record = json.load(f)
+    config = _config(record["config"])
+    mode = record["mode"]
+    switch = config.switch_iteration * config.horizon
+    if mode == "pair":
+      ppo_rows = _rows(os.path.join(root, "ppo", "metrics.jsonl"))
+      tpo_rows = [r for r in ppo_rows if r["env_steps"] <= switch]
+      tpo_rows += _rows(os.path.join(root, "tpo", "metrics.jsonl"))
+      sources = {"ppo": (ppo_rows, os.path.join(root, "ppo")),
+                 "tpo": (tpo_rows, os.path.join(root, "tpo"))}
+    else:
+      sources = {mode: (_rows(os.path.join(root, "metrics.jsonl")), root)}
+    seeds = record["seeds"]
+    # A vmapped run has per-seed curves only if train.py logged `train/return/seed<i>`.
+    per_seed = len(seeds) > 1 and any(f"{RETURN_KEY}/seed0" in r for rows, _ in
+                                      sources.values() for r in rows)
+    if len(seeds) == 1 or per_seed:
+      keys = [(str(s), RETURN_KEY if len(seeds) == 1 else f"{RETURN_KEY}/seed{i}")
+              for i, s in enumerate(seeds)]
+    else:
+      keys = [(f"{seeds[0]}-{seeds[-1]} (mean of {len(seeds)})", RETURN_KEY)]
+    for seed, key in keys:
+      curves = {a: _curve(rows, key) for a, (rows, _) in sources.items() if rows}
+      finals = {a: _final(os.path.join(d, "final_metrics.json"), key)
+                for a, (_, d) in sources.items()}
+      results.append(Result(env=record["env"], label=os.path.basename(os.path.dirname(root)),
+                            point=record["point"], seed=seed, mode=mode, config=config,
+                            device=record.get("device", "?"), curves=curves,
+                            finals={a: v for a, v in finals.items() if v is not None}))
+  if not results:
+    raise ReportError(f"no runs under {results_dir} (no run.json found)")
+  return results
+
+
+def _sweep_info(results_dir: str) -> dict:
+  """The spec the sweep saved (name, envs, ...); {} for results copied without it."""
+  path = os.path.join(results_dir, "sweep.json")
+  if not os.path.isfile(path):
+    return {}
+  with open(path) as f:
+    return json.load(f)
+
+
+def _env_order(results_dir: str, results: list[Result]) -> list[str]:
+  order = _sweep_info(results_dir).get("envs", [])
+  seen = {r.env for r in results}
+  return [e for e in order if e in seen] + sorted(seen - set(order))
+
+
+def _sort_points(results_dir: str, results: list[Result]) -> None:
+  """Grid points in the spec's axis-value order (else by value): 4, 8, 32, not 32, 4, 8."""
+  axes = _sweep_info(results_dir).get("axes", {})
+
+  def key(r: Result):
+    out = []
+    for k, v in r.point.items():
+      values = list(axes.get(k, []))
+      number = isinstance(v, int | float) and not isinstance(v, bool)
+      out.append((values.index(v) if v in values else len(values),
+                  (0, v, "") if number else (1, 0, str(v))))
+    return tuple(out)
+
+  results.sort(key=key)
+
+
+def _labels(results: list[Result]) -> list[str]:
+  return list(dict.fromkeys(r.label for r in results))
+
+
+# ------------------------------------------------------------------------------------------------
+# Figures.
+
+
+def _mean_std(curves: list[tuple[np.ndarray, np.ndarray]]):
+  """Mean and std over seeds at the env steps every seed has logged."""
+  common = functools.reduce(np.intersect1d, [s for s, _ in curves])
+  ys = np.stack([v[np.isin(s, common)] for s, v in curves])
+  with warnings.catch_warnings():  # columns before any episode ended are all NaN
+    warnings.simplefilter("ignore", RuntimeWarning)
+    return common, np.nanmean(ys, axis=0), np.nanstd(ys, axis=0)
+
+
+def _pretty(point: dict) -> str:
+  return ", ".join(f"{SYMBOLS.get(k, k)}={v}" for k, v in point.items()) or "base"
+
+
+def _footer(results: list[Result]) -> str:
+  """The device, the batch and the solver settings, as every figure should name them."""
+  configs = [r.config for r in results]
+  c = configs[0]
+
+  def setting(symbol, field):
+    values = sorted({getattr(x, field) for x in configs})
+    return f"{symbol}={values[0]}" if len(values) == 1 else f"{symbol} varied"
+
+  return (f"device: {', '.join(sorted({r.device for r in results}))} | preset {c.preset} | "
+          f"batch {c.num_envs} envs x {c.unroll_length} steps | "
+          f"{setting('K', 'num_actions')} {setting('S', 'num_simulations')} "
+          f"{setting('ρ', 'switch_ratio')} | {c.total_steps:,} steps per seed")
+
+
+def _panels(num: int):
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  cols = min(3, num)
+  rows = math.ceil(num / cols)
+  fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.6 * rows + 0.6), squeeze=False)
+  for ax in axes.flat[num:]:
+    ax.axis("off")
+  return plt, fig, list(axes.flat[:num])
+
+
+def _band(ax, curves, color, label, **line):
+  steps, mean, std = _mean_std(curves)
+  ax.plot(steps, mean, color=color, label=f"{label} (n={len(curves)})", **line)
+  ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
+
+
+def _finish(plt, fig, axes, title, footer, path):
+  import textwrap
+
+  for ax in axes:
+    ax.set_xlabel("env steps")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+  for ax in axes[::min(3, len(axes))]:  # the first column
+    ax.set_ylabel("average return (last 100 episodes)")
+  fig.suptitle(title)
+  footer = textwrap.fill(footer, int(fig.get_figwidth() * 15))
+  fig.text(0.5, 0.005, footer, ha="center", va="bottom", fontsize=7, color="0.35")
+  fig.tight_layout(rect=(0, 0.025 * (1 + footer.count("\n")) / fig.get_figheight() * 4, 1, 1))
+  fig.savefig(path, dpi=120)
+  plt.close(fig)
+
+
+def plot_curves(results: list[Result], envs: list[str], title: str, path: str) -> None:
+  """PPO vs TPO per env, mean ± std over seeds, the switch point as a vertical line."""
+  plt, fig, axes = _panels(len(envs))
+  for ax, env in zip(axes, envs, strict=True):
+    runs = [r for r in results if r.env == env]
+    for algo, color in (("ppo", "tab:blue"), ("tpo", "tab:red")):
+      curves = [r.curves[algo] for r in runs if algo in r.curves]
+      if curves:
+        _band(ax, curves, color, algo.upper())
+    if runs and runs[0].mode != "ppo":
+      ax.axvline(runs[0].switch_steps, color="0.3", linestyle="--", linewidth=1,
+                 label=f"switch ρ={runs[0].config.switch_ratio:g}")
+    ax.set_title(env)
+  _finish(plt, fig, axes, title, _footer(results), path)
+
+
+def plot_ablation(results: list[Result], envs: list[str], title: str, path: str) -> None:
+  """Figures 3-5: one panel per env, one TPO line per grid point (mean ± std over seeds)."""
+  import matplotlib
+
+  plt, fig, axes = _panels(len(envs))
+  colors = matplotlib.colormaps["tab10"].colors
+  labels = _labels(results)
+  for i, (ax, env) in enumerate(zip(axes, envs, strict=True)):
+    runs = [r for r in results if r.env == env]
+    ppo = [r.curves["ppo"] for r in runs if r.label == labels[0] and "ppo" in r.curves]
+    if ppo:
+      _band(ax, ppo, "0.5", "PPO", linestyle="--")
+    switches = {r.switch_steps for r in runs}
+    for j, label in enumerate(labels):
+      group = [r for r in runs if r.label == label and "tpo" in r.curves]
+      if not group:
+        continue
+      color = colors[j % len(colors)]
+      _band(ax, [r.curves["tpo"] for r in group], color, f"TPO {_pretty(group[0].point)}")
+      if len(switches) > 1:
+        ax.axvline(group[0].switch_steps, color=color, linestyle=":", linewidth=1)
+    if len(switches) == 1:
+      ax.axvline(switches.pop(), color="0.3", linestyle="--", linewidth=1, label="switch")
+    ax.set_title(f"({chr(ord('a') + i)}) {env}")
+  _finish(plt, fig, axes, title, _footer(results), path)
+
+
+# ------------------------------------------------------------------------------------------------
+# Tables.
+
+
+def _fmt(x: float | None, signed: bool = False) -> str:
+  if x is None or not math.isfinite(x):
+    return "–"
+  return f"{x:+.2f}" if signed else f"{x:.2f}"
+
+
+def _finals(group: list[Result], algo: str) -> np.ndarray:
+  return np.array([r.finals[algo] for r in group if algo in r.finals])
+
+
+def table3(results: list[Result], envs: list[str]) -> tuple[list[str], list[dict]]:
+  """Markdown lines and rows: min, avg and max over seeds of the final return, per algorithm."""
+  algos = [a for a in ALGOS if any(a in r.finals or a in r.curves for r in results)]
+  both = len(algos) == 2
+  labels = _labels(results)
+  head = ["Env", "Run"] if len(labels) > 1 else ["Env", "Source"]
+  head.append("Seeds")
+  for stat in ("Min", "Avg", "Max"):
+    head += [f"{stat} {a.upper()}" for a in algos] + ([f"{stat} Δ"] if both else [])
+  lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+  rows = []
+  for env in envs:
+    for label in labels:
+      group = [r for r in results if r.env == env and r.label == label]
+      if not group:
+        continue
+      finals = {a: _finals(group, a) for a in algos}
+      counts = {a: len(v) for a, v in finals.items()}
+      cells = [env, "ours" if len(labels) == 1 else _pretty(group[0].point),
+               "/".join(str(counts[a]) for a in algos) if len(set(counts.values())) > 1
+               else str(counts[algos[0]])]
+      row = {"env": env, "point": group[0].point, "seeds": counts}
+      for stat, fn in (("min", np.min), ("avg", np.mean), ("max", np.max)):
+        values = {a: float(fn(v)) if len(v) else None for a, v in finals.items()}
+        cells += [_fmt(values[a]) for a in algos]
+        row.update({f"{stat}_{a}": values[a] for a in algos})
+        if both:
+          delta = (None if None in values.values() else values["tpo"] - values["ppo"])
+          cells.append(_fmt(delta, signed=True))
+          row[f"{stat}_delta"] = delta
+      lines.append("| " + " | ".join(cells) + " |")
+      rows.append(row)
+    if env in PAPER_TABLE3:
+      paper = PAPER_TABLE3[env]
+      cells = [env, f"paper ({PAPER_NAMES[env]})", "5"]
+      for s in range(3):
+        mn = dict(zip(("ppo", "tpo", "delta"), paper[3 * s:3 * s + 3], strict=True))
+        cells += [_fmt(mn[a]) for a in algos] + ([_fmt(mn["delta"], signed=True)] if both else [])
+      lines.append("| " + " | ".join(cells) + " |")
+  return lines, rows
+
+
+def aggregates(results: list[Result], envs: list[str]) -> tuple[list[str], dict]:
+  """IQM and mean with stratified-bootstrap 95% CIs; P(TPO > PPO) where both ran."""
+  algos = [a for a in ALGOS if any(a in r.finals for r in results)]
+  labels = _labels(results)
+  out: dict = {"per_env": [], "across_envs": []}
+
+  def ci(values, statistic):
+    return "–" if not values or min(map(len, values)) == 0 else "{:.2f} [{:.2f}, {:.2f}]".format(
+        *bootstrap_ci(values, statistic))
+
+  one = len(labels) == 1  # no Run column for a sweep without axes
+  head = ["Env"] + ([] if one else ["Run"]) + [f"{a.upper()} IQM [95% CI]" for a in algos]
+  head += ["P(TPO > PPO) [95% CI]"] if len(algos) == 2 else []
+  lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+  for env in envs:
+    for label in labels:
+      group = [r for r in results if r.env == env and r.label == label]
+      if not group:
+        continue
+      finals = {a: _finals(group, a) for a in algos}
+      cells = [env] + ([] if one else [_pretty(group[0].point)])
+      cells += [ci([finals[a]], pooled_iqm) for a in algos]
+      if len(algos) == 2:
+        cells.append(ci([finals["tpo"], finals["ppo"]], probability_of_improvement))
+      lines.append("| " + " | ".join(cells) + " |")
+      out["per_env"].append({"env": env, "point": group[0].point, **{
+          a: dict(zip(("iqm", "low", "high"), bootstrap_ci([finals[a]], pooled_iqm),
+                      strict=True)) for a in algos if len(finals[a])}})
+  # Across envs: scores normalised per env by the paper's PPO average (ours where the paper has
+  # no number), so that one IQM pools envs of very different scales.
+  references = {}
+  for env in envs:
+    ours = _finals([r for r in results if r.env == env], "ppo")
+    if env in PAPER_PPO_AVG:
+      references[env] = (PAPER_PPO_AVG[env], "paper PPO avg")
+    elif len(ours) and abs(ours.mean()) > 0:
+      references[env] = (abs(float(ours.mean())), "our PPO mean")
+  pooled = [e for e in envs if e in references]
+  if len(pooled) < 2:
+    return lines, out
+  refs = "; ".join(f"{e}: {references[e][1]} {references[e][0]:.2f}" for e in pooled)
+  lines += ["", f"Across envs ({', '.join(pooled)}): final returns divided by each env's "
+            f"reference ({refs}), pooled; CIs resample seeds within each env.", ""]
+  head = ([] if one else ["Run"]) + [f"{a.upper()} {s} [95% CI]" for a in algos
+                                     for s in ("IQM", "mean")]
+  head += ["P(TPO > PPO) [95% CI]"] if len(algos) == 2 else []
+  lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+  for label in labels:
+    group = [r for r in results if r.label == label and r.env in references]
+    scores = {a: [_finals([r for r in group if r.env == e], a) / references[e][0]
+                  for e in pooled] for a in algos}
+    cells = [] if one else [_pretty(group[0].point)]
+    for a in algos:
+      cells += [ci(scores[a], pooled_iqm), ci(scores[a], pooled_mean)]
+    if len(algos) == 2:
+      cells.append(ci(scores["tpo"] + scores["ppo"], probability_of_improvement))
+    lines.append("| " + " | ".join(cells) + " |")
+    out["across_envs"].append({"point": group[0].point, **{
+        a: dict(zip(("iqm", "low", "high"), bootstrap_ci(scores[a], pooled_iqm), strict=True))
+        for a in algos if min(map(len, scores[a])) > 0}})
+  return lines, out
+
+
+# ------------------------------------------------------------------------------------------------
+# The report.
+
+
+def write_report(results_dir: str) -> list[str]:
+  """Writes every figure and table of a sweep into <results_dir>/report/; returns the paths."""
+  results = load_results(results_dir)
+  envs = _env_order(results_dir, results)
+  _sort_points(results_dir, results)
+  labels = _labels(results)
+  name = _sweep_info(results_dir).get("name") or os.path.basename(os.path.normpath(results_dir))
+  out = os.path.join(results_dir, "report")
+  os.makedirs(out, exist_ok=True)
+  paths = []
+  for label in labels:
+    group = [r for r in results if r.label == label]
+    if len(labels) == 1 or group[0].mode == "pair":
+      path = os.path.join(out, "curves.png" if len(labels) == 1 else f"curves_{label}.png")
+      title = f"{name}: PPO vs TPO" + ("" if len(labels) == 1 else f", {_pretty(group[0].point)}")
+      plot_curves(group, [e for e in envs if any(r.env == e for r in group)], title, path)
+      paths.append(path)
+  if len(labels) > 1:
+    path = os.path.join(out, "ablation.png")
+    axes = ", ".join(SYMBOLS.get(k, k) for k in results[0].point)
+    plot_ablation(results, envs, f"{name}: TPO training curves, varying {axes}", path)
+    paths.append(path)
+
+  table_lines, table_rows = table3(results, envs)
+  agg_lines, agg = aggregates(results, envs)
+  both = all(any(a in r.finals for r in results) for a in ALGOS)
+  doc = [f"# {name}: final return (Table 3 layout)", "",
+         f"Final `{RETURN_KEY}` (mean return of the last 100 training episodes) of each seed; "
+         "min, avg and max over the finished seeds" + ("; Δ = TPO − PPO of each column" if both
+                                                       else "") + ". Paper rows: Table 3 (Gym v2, "
+         "4M steps, ρ = 0.5, K = S = 32, 5 seeds), copied for comparison; the envs here are MJX "
+         "ports.", "", f"Settings: {_footer(results)}.", "",
+         *table_lines, "", "## Aggregate statistics", "",
+         "IQM: the mean of the middle 50% of seeds' final returns (Agarwal et al., 2021). 95% "
+         f"CIs: percentile stratified bootstrap, {BOOTSTRAP_REPS} resamples of the seeds."
+         + (" P(TPO > PPO): the chance that a TPO seed beats a PPO seed (ties count half)."
+            if both else ""), "", *agg_lines, ""]
+  path = os.path.join(out, "table3.md")
+  with open(path, "w") as f:
+    f.write("\n".join(doc))
+  paths.append(path)
+  with open(os.path.join(out, "report.json"), "w") as f:
+    json.dump({"table3": table_rows, "aggregates": agg}, f, indent=2)
+  paths.append(os.path.join(out, "report.json"))
+  print(f"report: {', '.join(os.path.relpath(p) for p in paths)}")
+  return paths
