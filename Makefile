@@ -10,6 +10,7 @@ ENV     ?= ant
 PRESET  ?= paper
 MODE    ?= $(if $(RESTORE),tpo,pair)
 ARGS    ?=
+PORT    ?= 6006
 SPEC    ?= experiments/table3.json
 RESULTS ?= $(wildcard experiments/results/*)
 
@@ -30,6 +31,17 @@ test: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check tpo_jax tests benchmarks
+
+eval: $(STAMP)
+	$(if $(RUN),,$(error usage: make eval RUN=runs/<name> [ARGS="--episodes 10 --render episode.html"]))
+	$(BIN)/python -m tpo_jax.evaluate $(RUN) $(ARGS)
+
+tensorboard: $(VENV)/.installed-tensorboard
+	$(BIN)/tensorboard --logdir $(or $(RUN),runs) --port $(PORT)
+
+$(VENV)/.installed-tensorboard: $(STAMP)
+	$(BIN)/python -m pip install -q -e ".[tensorboard]"
+	@touch $@
 
 sweep: $(STAMP)
 	$(BIN)/python -m tpo_jax.sweep run $(SPEC) $(ARGS)

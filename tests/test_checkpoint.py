@@ -165,3 +165,14 @@ def test_sigint_saves_a_checkpoint(tmp_path):
   assert proc.returncode == 130, err[-2000:]
   assert "--resume --name int" in err
   assert checkpoint.latest_complete(str(tmp_path / "int" / "checkpoints")) is not None
+
+
+def test_zero_size_leaves_round_trip(tmp_path):
+  # MJX data has empty arrays (hopper's `act`), which orbax alone refuses to save.
+  state = {"w": jnp.arange(3.0), "act": jnp.zeros((4, 0)), "i": jnp.int32(2)}
+  ck = checkpoint.Checkpointer(str(tmp_path / "checkpoints"))
+  ck.save(1, state, {"config": {}})
+  ck.close()
+  restored, _ = checkpoint.restore(str(tmp_path), state, {})
+  assert restored["act"].shape == (4, 0)
+  np.testing.assert_array_equal(restored["w"], state["w"])

@@ -18,6 +18,7 @@ import shutil
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
@@ -74,6 +75,11 @@ def _clean_temporaries(directory: str) -> None:
       shutil.rmtree(full, ignore_errors=True)
 
 
+def _fill_empty(x):
+  """orbax refuses zero-size arrays, and MJX data has some (hopper's `act`): store one element."""
+  return np.zeros((1,), x.dtype) if np.size(x) == 0 else x
+
+
 class Checkpointer:
   """Saves and restores TrainState pytrees under one run's `checkpoints/` folder."""
 
@@ -91,6 +97,7 @@ class Checkpointer:
 
   def save(self, step: int, state: Any, meta: dict) -> None:
     meta = {**meta, "format_version": FORMAT_VERSION, "step": int(step)}
+    state = jax.tree.map(_fill_empty, state)
     self._manager.save(
         int(step),
         args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
@@ -136,7 +143,7 @@ def restore(path: str, target: Any, expected: dict) -> tuple[Any, dict]:
   """Restores the full state at `path` into the structure of `target` (a TrainState)."""
   directory, step, meta = read_meta(path)
   check_compatible(meta, expected, path)
-  abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
+  abstract = jax.tree.map(lambda x: ocp.utils.to_shape_dtype_struct(_fill_empty(x)), target)
   try:
     manager = ocp.CheckpointManager(directory)
     state = manager.restore(
@@ -145,6 +152,9 @@ def restore(path: str, target: Any, expected: dict) -> tuple[Any, dict]:
   except Exception as e:
     raise CheckpointError(f"checkpoint {directory}/{step} is corrupt or does not match this "
                           f"program's state ({type(e).__name__})") from None
+  # Zero-size leaves were stored as one element; give them back their real (empty) shape.
+  state = jax.tree.map(lambda r, t: jnp.zeros(t.shape, t.dtype) if np.size(t) == 0 else r,
+                       state, target)
   _check_shapes(state, target, f"{directory}/{step}")
   return state, meta
 

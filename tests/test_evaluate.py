@@ -1,0 +1,271 @@
+"""`python -m tpo_jax.evaluate` on a tiny point-env checkpoint; pictures of a few hopper steps.
+
+The HTML viewer is a web page, so it is opened in a real headless browser (Debian's chromium,
+offline): it must load without a JavaScript error and draw the robot. Videos need an offscreen GL
+context; their test skips, naming why, where none exists.
+"""
+
+import json
+import os
+import shutil
+import struct
+import subprocess
+import sys
+import zlib
+
+import jax
+import numpy as np
+import pytest
+
+from tpo_jax import checkpoint, envs, evaluate, normalizer, render, rollout, train
+from tpo_jax import config as config_lib
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+NO_CHROMIUM = "chromium not installed (apt-get install -y chromium); CI installs it"
+HOPPER_STEPS = 8
+
+
+@pytest.fixture(scope="module")
+def point_run(tmp_path_factory):
+  """A run folder holding a 3-iteration PPO checkpoint of the point env."""
+  run_dir = str(tmp_path_factory.mktemp("point-run"))
+  config = config_lib.make("point", overrides={
+      "num_envs": 8, "unroll_length": 8, "minibatch_size": 32, "num_epochs": 1,
+      "total_steps": 8 * 8 * 3, "num_simulations": 4, "num_actions": 4, "num_evals": 0,
+      "num_eval_envs": 2})
+  train.train(config, run_dir, phases=("ppo",), progress=False)
+  return run_dir
+
+
+def _main(args, capsys):
+  rc = evaluate.main([str(a) for a in args])
+  out, err = capsys.readouterr()
+  return rc, out, err
+
+
+def test_both_modes_write_the_statistics(point_run, tmp_path, capsys):
+  path = tmp_path / "results.json"
+  rc, out, _ = _main([point_run, "--episodes", 3, "--mode", "both", "--out", path], capsys)
+  assert rc == 0
+  report = json.loads(path.read_text())
+  assert report["env"] == "point" and report["step"] == 3 and report["episodes"] == 3
+  for actor in ("policy", "search"):
+    r = report[actor]
+    assert actor in out
+    assert len(r["returns"]) == len(r["lengths"]) == 3
+    assert all(1 <= n <= 50 for n in r["lengths"])
+    assert r["return_mean"] == pytest.approx(np.mean(r["returns"]), rel=1e-6)
+    assert r["return_std"] == pytest.approx(np.std(r["returns"]), rel=1e-5, abs=1e-6)
+    assert r["length_mean"] == pytest.approx(np.mean(r["lengths"]))
+    assert r["length_std"] == pytest.approx(np.std(r["lengths"]), abs=1e-6)
+  # The search plays with the saved S and K, greedily and without root noise at test time.
+  search = report["search_config"]
+  assert (search["num_simulations"], search["num_actions"]) == (4, 4)
+  assert (search["temperature_mode"], search["dirichlet_weight"]) == ("greedy", 0.0)
+  # The policy actor is exactly checkpoint.load_policy's mean, on rollout.evaluate's episodes.
+  policy_fn, config = checkpoint.load_policy(point_run)
+  env = envs.load("point", config.episode_length)
+  expected = rollout.evaluate(env, lambda k, obs, s: (policy_fn(s.obs), {}),
+                              normalizer.init(env.observation_size),
+                              jax.random.fold_in(jax.random.PRNGKey(0), 0), 3)
+  assert report["policy"]["return_mean"] == pytest.approx(float(expected["eval/return"]), 1e-5)
+  assert report["policy"]["return_std"] == pytest.approx(float(expected["eval/return_std"]), 1e-4)
+
+
+def test_search_overrides_and_improves_on_the_policy_mean(point_run, tmp_path, capsys):
+  # After 3 PPO iterations the mean barely moves the point (about -16 a 50-step episode); a
+  # search of 16 simulations over 8 sampled actions, scored by the real rewards, steers it home.
+  path = tmp_path / "results.json"
+  rc, _, _ = _main([point_run, "--episodes", 8, "--batch_size", 4, "--num_simulations", 16,
+                    "--num_actions", 8, "--out", path], capsys)
+  assert rc == 0
+  report = json.loads(path.read_text())
+  assert (report["search_config"]["num_simulations"], report["search_config"]["num_actions"]) == (
+      16, 8)
+  assert len(report["search"]["returns"]) == 8
+  assert report["search"]["return_mean"] > report["policy"]["return_mean"] + 2.0, report
+
+
+def test_missing_or_corrupt_checkpoint_is_one_line_and_exit_2(point_run, tmp_path, capsys):
+  rc, out, err = _main([tmp_path / "nowhere", "--episodes", 2], capsys)
+  assert rc == 2 and out == ""
+  missing = tmp_path / "nowhere"
+  assert err.strip().splitlines()[-1] == f"error: checkpoint path {missing} does not exist"
+  damaged = tmp_path / "damaged"
+  shutil.copytree(point_run, damaged)
+  for root, _, files in os.walk(damaged / "checkpoints" / "3" / "state"):
+    for name in files:
+      if name not in ("_METADATA", "_sharding"):
+        open(os.path.join(root, name), "wb").close()
+  rc, out, err = _main([damaged / "checkpoints" / "3"], capsys)
+  assert rc == 2
+  last = err.strip().splitlines()[-1]
+  assert last.startswith("error: checkpoint ") and "corrupt" in last
+  rc, _, err = _main([point_run, "--mode", "planning"], capsys)
+  assert rc == 2 and "invalid choice" in err
+
+
+def test_a_picture_that_cannot_be_made_fails_alone_with_exit_3(point_run, tmp_path, capsys,
+                                                                monkeypatch):
+  monkeypatch.setenv("MUJOCO_GL", "no-such-backend")  # no offscreen GL can be found
+  path = tmp_path / "results.json"
+  rc, _, err = _main([point_run, "--episodes", 2, "--mode", "policy", "--out", path,
+                      "--render", tmp_path / "episode.html", "--video", tmp_path / "episode.gif"],
+                     capsys)
+  assert rc == 3
+  assert "no offscreen OpenGL context found" in err and "MUJOCO_GL=osmesa" in err
+  assert "env point has no MuJoCo model" in err
+  report = json.loads(path.read_text())  # the evaluation itself is complete
+  assert len(report["policy"]["returns"]) == 2
+  assert len(report["pictures"]["errors"]) == 2
+  assert not (tmp_path / "episode.html").exists() and not (tmp_path / "episode.gif").exists()
+
+
+# ------------------------------------------------------------------------------------------------
+# Pictures of a real MJX env: one hopper episode of a few random steps, recorded by the same loop
+# the CLI uses.
+
+
+@pytest.fixture(scope="module")
+def hopper():
+  env = envs.load("hopper", HOPPER_STEPS)
+
+  def act(key, state):
+    return jax.random.uniform(key, (state.obs.shape[0], env.action_size), minval=-1, maxval=1)
+
+  run = jax.jit(lambda key: evaluate.run_episodes(env, act, key, num_envs=1, record=True))
+  _, lengths, frames = jax.device_get(run(jax.random.PRNGKey(0)))
+  frames = jax.tree.map(lambda x: x[: int(lengths[0]) + 1], frames)
+  return env, frames
+
+
+@pytest.mark.mjx
+def test_frames_follow_the_episode(hopper):
+  env, frames = hopper
+  assert 2 <= frames.num_frames <= HOPPER_STEPS + 1
+  assert frames.qpos.shape[1:] == (env.sys.mj_model.nq,)
+  assert frames.pos.shape[1:] == (4, 3) and frames.rot.shape[1:] == (4, 4)
+  assert np.all(np.isfinite(frames.pos))
+  assert not np.allclose(frames.qpos[0], frames.qpos[-1])  # the robot moved
+  np.testing.assert_allclose(np.linalg.norm(frames.rot, axis=-1), 1.0, atol=1e-4)
+
+
+@pytest.mark.mjx
+def test_html_viewer_references_no_url(hopper):
+  env, frames = hopper
+  page = render.html(env.sys, frames, env.dt, "hopper")
+  assert "://" not in page and " src=" not in page and " href=" not in page
+  data = page.split('id="trajectory">')[1].split("</script>")[0]
+  payload = json.loads(data)
+  assert len(payload["frames"]["pos"]) == frames.num_frames
+  assert sorted(payload["geoms"]) == ["foot", "leg", "thigh", "torso", "world"]
+  # brax's own page is the one that needs a network: three.js etc. come from CDNs.
+  assert "https://unpkg.com/three" in render.html(env.sys, frames, env.dt, viewer="brax")
+
+
+def _chromium(tmp_path, url, *flags):
+  command = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+             "--no-first-run", "--disable-background-networking", "--disable-component-update",
+             "--disable-sync", f"--user-data-dir={tmp_path / 'chromium-profile'}",
+             "--enable-logging=stderr", "--v=0", "--window-size=640,480",
+             "--virtual-time-budget=5000", *flags, url]
+  return subprocess.run(command, capture_output=True, text=True, timeout=120)
+
+
+def _read_png(path) -> np.ndarray:
+  """Decodes an 8-bit, non-interlaced RGB(A) PNG (what chromium writes) into [H, W, C] uint8."""
+  blob = open(path, "rb").read()
+  assert blob[:8] == b"\x89PNG\r\n\x1a\n"
+  pos, chunks = 8, {}
+  while pos < len(blob):
+    (size,), kind = struct.unpack(">I", blob[pos:pos + 4]), blob[pos + 4:pos + 8]
+    chunks.setdefault(kind, []).append(blob[pos + 8:pos + 8 + size])
+    pos += 12 + size
+  width, height, depth, color, _, _, interlace = struct.unpack(">IIBBBBB", chunks[b"IHDR"][0])
+  assert depth == 8 and color in (2, 6) and interlace == 0
+  channels = 3 if color == 2 else 4
+  raw = np.frombuffer(zlib.decompress(b"".join(chunks[b"IDAT"])), np.uint8)
+  rows = raw.reshape(height, 1 + width * channels)
+  image = np.zeros((height, width * channels), np.int32)
+  for y in range(height):  # undo the per-row filters (PNG spec, section 9)
+    kind, line = rows[y, 0], rows[y, 1:].astype(np.int32)
+    above = image[y - 1] if y else np.zeros_like(line)
+    if kind in (0, 2):
+      image[y] = (line + (above if kind == 2 else 0)) % 256
+      continue
+    out = np.zeros_like(line)
+    for x in range(line.size):
+      left = out[x - channels] if x >= channels else 0
+      up_left = above[x - channels] if x >= channels else 0
+      if kind == 1:
+        pred = left
+      elif kind == 3:
+        pred = (left + above[x]) // 2
+      else:  # Paeth
+        p = left + above[x] - up_left
+        pa, pb, pc = abs(p - left), abs(p - above[x]), abs(p - up_left)
+        pred = left if pa <= pb and pa <= pc else (above[x] if pb <= pc else up_left)
+      out[x] = (line[x] + pred) % 256
+    image[y] = out
+  return image.reshape(height, width, channels)[..., :3].astype(np.uint8)
+
+
+@pytest.mark.mjx
+@pytest.mark.skipif(CHROMIUM is None, reason=NO_CHROMIUM)
+def test_html_viewer_draws_in_a_headless_browser(hopper, tmp_path):
+  env, frames = hopper
+  page = tmp_path / "hopper.html"
+  render.save_html(str(page), env.sys, frames, env.dt, "hopper")
+  url = f"file://{page}#frame=2&paused"
+  dom = _chromium(tmp_path, url, "--dump-dom")
+  assert dom.returncode == 0, dom.stderr[-2000:]
+  assert "Uncaught" not in dom.stderr, dom.stderr[-2000:]
+  assert "data-error" not in dom.stdout
+  assert 'data-drawn-geoms="4"' in dom.stdout and 'data-frame="2"' in dom.stdout
+  shot = tmp_path / "hopper.png"
+  done = _chromium(tmp_path, url, f"--screenshot={shot}")
+  assert done.returncode == 0 and shot.exists(), done.stderr[-2000:]
+  assert "Uncaught" not in done.stderr, done.stderr[-2000:]
+  image = _read_png(shot)
+  assert image.shape[:2] == (480, 640)
+  assert image.reshape(-1, 3).std(axis=0).min() > 10  # not a blank page
+  # The hopper's capsules are brax's brown (0.4, 0.33, 0.26), shaded: red > green > blue.
+  r, g, b = (image[..., i].astype(int) for i in range(3))
+  brown = (r - b > 25) & (r > g) & (g > b)
+  assert brown.mean() > 0.005, f"only {brown.mean():.4f} of the pixels show the robot"
+
+
+_VIDEO_SCRIPT = """
+import json, sys
+import numpy as np
+from tpo_jax import render
+render.select_gl_backend()  # before mujoco is imported
+import mujoco
+from etils import epath
+model = mujoco.MjModel.from_xml_path(str(epath.resource_path("brax") / "envs/assets/hopper.xml"))
+frames = render.Frames(**dict(np.load(sys.argv[1])))
+print(json.dumps(render.write_video(sys.argv[2], model, frames, float(sys.argv[3]), 160, 120)))
+"""
+
+
+@pytest.mark.mjx
+def test_gif_video_of_the_episode(hopper, tmp_path):
+  pytest.importorskip("PIL", reason="writing a GIF needs Pillow")
+  backend = render.find_gl_backend()
+  if backend is None:
+    pytest.skip(f"no offscreen GL context here: {render.NO_GL_HELP}")
+  env, frames = hopper
+  npz, gif = tmp_path / "frames.npz", tmp_path / "hopper.gif"
+  np.savez(npz, qpos=frames.qpos, qvel=frames.qvel, pos=frames.pos, rot=frames.rot)
+  # A fresh process: MuJoCo picks its GL backend once, at import, and this one imported it.
+  done = subprocess.run([sys.executable, "-c", _VIDEO_SCRIPT, str(npz), str(gif), str(env.dt)],
+                        capture_output=True, text=True, timeout=300,
+                        env={**os.environ, "MUJOCO_GL": backend})
+  assert done.returncode == 0, done.stderr[-2000:]
+  info = json.loads(done.stdout.strip().splitlines()[-1])
+  from PIL import Image
+
+  video = Image.open(gif)
+  assert video.n_frames == info["frames"] == len(range(0, frames.num_frames, 4))  # ~30 of 125 fps
+  assert video.size == (160, 120)
+  assert np.asarray(video.convert("RGB")).std() > 10

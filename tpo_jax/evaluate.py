@@ -1,0 +1,457 @@
+"""`python -m tpo_jax.evaluate RUN_OR_CHECKPOINT`: test-time returns of a saved agent, and pictures.
+
+Two actors, each on the same N fresh episodes (one full episode per env, no auto-reset):
+
+  policy  the policy mean a = mu_theta(s), as in training's deterministic evaluation;
+  search  the TPO tree search (search.py) as the actor, with the saved config's S, K, c_puct and
+          prior (--num_simulations / --num_actions override S and K). At test time the search
+          plays its most visited root child (temperature_mode greedy) and puts no Dirichlet noise
+          on the root priors (dirichlet_weight 0): both are exploration for training, as in
+          AlphaZero's evaluation. --temperature_mode / --dirichlet_weight restore them.
+
+Everything comes from the checkpoint folder alone: the saved config (env, sizes, search
+settings), the policy and value parameters, and the observation normaliser. A run of vmapped
+seeds is evaluated on its first seed, as `checkpoint.load_policy` does.
+
+Outputs: a table on stdout, and the same numbers (plus every episode's return and length) as JSON
+(--out, default <run>/eval-<step>.json). --render writes one episode (the first) as an HTML
+viewer that needs no network and no GL; --video as a GIF or MP4 rendered by MuJoCo, which needs
+an offscreen GL context (render.py says which).
+
+Exit codes: 0 done; 2 an unusable checkpoint or flag (one line on stderr, nothing run); 3 the
+evaluation ran and its JSON is written, but a requested picture could not be made.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+from tpo_jax import checkpoint as checkpoint_lib
+from tpo_jax import config as config_lib
+from tpo_jax import render as render_lib
+
+MODES = ("policy", "search", "both")
+ACTORS = ("policy", "search")
+EXIT_BAD_INPUT = 2
+EXIT_PICTURE_FAILED = 3
+
+# Test-time search settings that differ from training's; each is a flag.
+TEST_TIME_SEARCH = {"temperature_mode": "greedy", "dirichlet_weight": 0.0}
+
+ActFn = Callable[[Any, Any], Any]  # (key, env_state [B]) -> action [B, A]
+CheckpointError = checkpoint_lib.CheckpointError
+
+
+@dataclasses.dataclass(frozen=True)
+class Agent:
+  """A trained agent rebuilt from one checkpoint."""
+
+  config: config_lib.Config
+  networks: Any  # networks.Networks
+  params: Any  # networks.Params
+  obs_stats: Any  # normalizer.RunningStats
+  meta: dict  # the checkpoint's metadata
+  checkpoint: str  # the step's folder
+  step: int
+
+
+# ------------------------------------------------------------------------------------------------
+# Loading.
+
+
+def load_agent(path: str) -> Agent:
+  """Rebuilds config, networks, parameters and normaliser from a run, checkpoints or step folder.
+
+  Raises CheckpointError (one line) for anything unusable: missing, incomplete, corrupt, or not
+  holding a policy of the sizes its config names.
+  """
+  import jax
+  import numpy as np
+
+  from tpo_jax import networks as networks_lib
+  from tpo_jax import normalizer
+
+  directory, step, _ = checkpoint_lib.read_meta(path)
+  where = os.path.join(directory, str(step))
+  raw, meta = checkpoint_lib.restore_raw(where)
+  try:
+    config = config_lib.from_dict(meta["config"])
+  except config_lib.ConfigError as e:
+    raise CheckpointError(f"checkpoint {where} has an unusable config: {e}") from None
+  try:
+    sizes = int(meta["observation_size"]), int(meta["action_size"])
+    params = networks_lib.Params(policy=raw["params"]["policy"], value=raw["params"]["value"])
+    stats = normalizer.RunningStats(**raw["obs_stats"])
+  except (KeyError, TypeError, ValueError):
+    raise CheckpointError(f"checkpoint {where} holds no policy (parameters, normaliser or sizes "
+                          f"missing)") from None
+  networks = networks_lib.make_networks(*sizes, config.hidden_sizes, config.init_std)
+  if config.num_seeds > 1:  # a vmapped-seeds run: take the first seed
+    params, stats = jax.tree.map(lambda x: x[0], (params, stats))
+  expected = jax.eval_shape(networks.init, jax.random.PRNGKey(0))
+  shapes = lambda tree: sorted((jax.tree_util.keystr(k), np.shape(x))
+                               for k, x in jax.tree_util.tree_leaves_with_path(tree))
+  if shapes(expected) != shapes(params):
+    raise CheckpointError(f"checkpoint {where}: its network parameters do not match the sizes "
+                          f"of its config")
+  return Agent(config, networks, params, stats, meta, where, step)
+
+
+def _check_env(agent: Agent, env) -> None:
+  for key in ("observation_size", "action_size"):
+    saved, here = int(agent.meta[key]), int(getattr(env, key))
+    if saved != here:
+      raise CheckpointError(f"checkpoint {agent.checkpoint} was saved with {key} {saved}; env "
+                            f"{env.name} has {here}")
+
+
+# ------------------------------------------------------------------------------------------------
+# Actors and the pure evaluation loop.
+
+
+def policy_actor(agent: Agent) -> ActFn:
+  """The policy mean on the normalised observation (what `checkpoint.load_policy` plays)."""
+  from tpo_jax import normalizer
+
+  def act(key, env_state):
+    del key
+    mean, _ = agent.networks.policy(agent.params,
+                                    normalizer.normalize(agent.obs_stats, env_state.obs))
+    return mean
+
+  return act
+
+
+def search_config(agent: Agent, overrides: dict):
+  """The SearchConfig of the saved config with `overrides` (Config field names) applied."""
+  from tpo_jax import train_step
+
+  config = dataclasses.replace(agent.config, **overrides)
+  config_lib.validate(config)
+  try:
+    return train_step.search_config(config)
+  except ValueError as e:  # SearchConfig's own checks
+    raise config_lib.ConfigError(str(e)) from None
+
+
+def search_actor(agent: Agent, env, config) -> ActFn:
+  """The tree search's played action at each step (search.py, with `config` a SearchConfig)."""
+  from tpo_jax import search as search_lib
+
+  search_fn = search_lib.make_search_fn(env, agent.networks, config)
+
+  def act(key, env_state):
+    return search_fn(agent.params, agent.obs_stats, env_state, key).action
+
+  return act
+
+
+def run_episodes(env, act_fn: ActFn, key, num_envs: int, record: bool = False):
+  """Plays one episode in each of `num_envs` fresh envs, until all have ended or hit the limit.
+
+  Pure and jittable. An env's episode ends at its first `done` (termination or time limit) or at
+  its first non-finite observation or reward (MJX can blow up), whose step is counted with zero
+  reward. The loop stops as soon as every episode has ended.
+
+  Args:
+    act_fn: (key, env_state [B]) -> action [B, A].
+    key: reset keys are `split(split(key)[0], num_envs)`, as in `rollout.evaluate`.
+    record: also keep env 0's drawable states (`render.Frames`).
+  Returns:
+    (returns [B], lengths [B], frames): frames are [episode_length + 1, ...] from env 0's reset on
+    (only the first lengths[0] + 1 mean anything), or None without `record`.
+  """
+  import jax
+  import jax.numpy as jnp
+
+  key_reset, key_steps = jax.random.split(key)
+  state = jax.vmap(env.reset)(jax.random.split(key_reset, num_envs))
+  step_fn = jax.vmap(env.step)
+  horizon = env.episode_length
+  frames = None
+  if record:
+    first = render_lib.frame_of(jax.tree.map(lambda x: x[0], state))
+    frames = jax.tree.map(
+        lambda x: jnp.zeros((horizon + 1,) + x.shape, x.dtype).at[0].set(x), first)
+
+  def running(carry):
+    t, _, _, _, alive, _ = carry
+    return (t < horizon) & jnp.any(alive > 0)
+
+  def one_step(carry):
+    t, state, total, length, alive, frames = carry
+    state = step_fn(state, act_fn(jax.random.fold_in(key_steps, t), state))
+    finite = jnp.all(jnp.isfinite(state.obs), axis=-1) & jnp.isfinite(state.reward)
+    total = total + alive * jnp.where(finite, state.reward, 0.0)
+    length = length + alive
+    alive = alive * (1.0 - state.done) * finite
+    if record:
+      now = render_lib.frame_of(jax.tree.map(lambda x: x[0], state))
+      frames = jax.tree.map(lambda buf, x: buf.at[t + 1].set(x), frames, now)
+    return t + 1, state, total, length, alive, frames
+
+  zeros = jnp.zeros((num_envs,), jnp.float32)
+  carry = (jnp.zeros((), jnp.int32), state, zeros, zeros, jnp.ones_like(zeros), frames)
+  _, _, total, length, _, frames = jax.lax.while_loop(running, one_step, carry)
+  return total, length, frames
+
+
+def _first(count: int, x) -> Any:
+  return x[:count]
+
+
+def evaluate_actor(env, act_fn: ActFn, key, num_episodes: int, batch_size: int,
+                   record: bool = False) -> dict:
+  """Runs `num_episodes` episodes in batches of `batch_size` (one compile); host numbers.
+
+  Batch i uses `fold_in(key, i)`, so two actors given the same key start from the same states.
+  """
+  import jax
+  import numpy as np
+
+  run = jax.jit(functools.partial(run_episodes, env, act_fn, num_envs=batch_size, record=record))
+  start = time.time()
+  compiled = run.lower(jax.random.fold_in(key, 0)).compile()
+  compile_s = time.time() - start
+  start = time.time()
+  returns, lengths, frames = [], [], None
+  for i in range(math.ceil(num_episodes / batch_size)):
+    total, length, recorded = jax.device_get(compiled(jax.random.fold_in(key, i)))
+    returns.append(np.asarray(total))
+    lengths.append(np.asarray(length))
+    if i == 0 and record:
+      frames = jax.tree.map(functools.partial(_first, int(length[0]) + 1), recorded)
+  returns = np.concatenate(returns)[:num_episodes]
+  lengths = np.concatenate(lengths)[:num_episodes]
+  return {
+      "return_mean": float(np.mean(returns)),
+      "return_std": float(np.std(returns)),
+      "length_mean": float(np.mean(lengths)),
+      "length_std": float(np.std(lengths)),
+      "returns": [float(r) for r in returns],
+      "lengths": [int(n) for n in lengths],
+      "compile_s": round(compile_s, 3),
+      "run_s": round(time.time() - start, 3),
+      "frames": frames,
+  }
+
+
+# ------------------------------------------------------------------------------------------------
+# Command line. Python below only parses, loads, prints and writes files.
+
+
+class _Parser(argparse.ArgumentParser):
+  def error(self, message):  # one line, not argparse's usage block
+    raise config_lib.ConfigError(f"{message} (see --help)")
+
+
+def _positive(text: str) -> int:
+  value = int(text)
+  if value < 1:
+    raise ValueError(text)
+  return value
+
+
+_positive.__name__ = "positive integer"
+
+
+def build_parser() -> argparse.ArgumentParser:
+  p = _Parser(prog="python -m tpo_jax.evaluate", description=__doc__.split("\n")[0])
+  p.add_argument("checkpoint", help="a run folder, its checkpoints/ folder, or one step's folder")
+  p.add_argument("--episodes", type=_positive, default=10, help="episodes per actor (default 10)")
+  p.add_argument("--mode", choices=MODES, default="both", help="which actors (default both)")
+  p.add_argument("--out", default=None, help="results JSON (default <run>/eval-<step>.json)")
+  p.add_argument("--render", default=None, metavar="OUT.html",
+                 help="write the first episode as an HTML viewer (no network, no GL)")
+  p.add_argument("--video", default=None, metavar="OUT.gif|OUT.mp4",
+                 help="write the first episode as a video (needs offscreen GL)")
+  p.add_argument("--render_actor", choices=ACTORS, default=None,
+                 help="whose episode to picture (default: policy, or search with --mode search)")
+  p.add_argument("--viewer", choices=render_lib.VIEWERS, default="canvas",
+                 help="canvas: self-contained (default); brax: brax's page, loads JS from CDNs")
+  p.add_argument("--video_size", default="640x480", help="WIDTHxHEIGHT (default 640x480)")
+  p.add_argument("--num_simulations", type=_positive, default=None, help="S (default: saved)")
+  p.add_argument("--num_actions", type=_positive, default=None, help="K (default: saved)")
+  p.add_argument("--temperature_mode", default=TEST_TIME_SEARCH["temperature_mode"],
+                 help="how the search picks its move (default greedy: most visited)")
+  p.add_argument("--dirichlet_weight", type=float, default=TEST_TIME_SEARCH["dirichlet_weight"],
+                 help="root noise weight (default 0 at test time)")
+  p.add_argument("--episode_length", type=_positive, default=None, help="(default: saved)")
+  p.add_argument("--batch_size", type=_positive, default=None,
+                 help="episodes run in parallel (default: all)")
+  p.add_argument("--seed", type=int, default=0, help="initial states (default 0)")
+  return p
+
+
+def _video_size(text: str) -> tuple[int, int]:
+  try:
+    width, height = (int(v) for v in text.lower().split("x"))
+  except ValueError:
+    raise config_lib.ConfigError(f"--video_size {text!r} is not WIDTHxHEIGHT") from None
+  if not (16 <= width <= 4096 and 16 <= height <= 4096):
+    raise config_lib.ConfigError(f"--video_size {text!r} must be between 16 and 4096 a side")
+  return width, height
+
+
+def _enable_compilation_cache() -> None:
+  # The same cache as training (train.py), so evaluating a run again skips the compile.
+  import jax
+
+  cache = os.environ.get("TPO_JAX_CACHE", os.path.join(os.getcwd(), ".cache", "jax"))
+  jax.config.update("jax_compilation_cache_dir", cache)
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+
+
+def _table(results: dict, header: str) -> str:
+  lines = [header, f"{'actor':<8}{'return mean':>13}{'std':>10}{'length mean':>13}{'std':>9}"
+                   f"{'compile s':>11}{'run s':>9}"]
+  for actor in ACTORS:
+    if actor in results:
+      r = results[actor]
+      lines.append(f"{actor:<8}{r['return_mean']:>13.2f}{r['return_std']:>10.2f}"
+                   f"{r['length_mean']:>13.1f}{r['length_std']:>9.1f}{r['compile_s']:>11.1f}"
+                   f"{r['run_s']:>9.1f}")
+  return "\n".join(lines)
+
+
+def _write_json(path: str, report: dict) -> None:
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  with open(path, "w") as f:
+    json.dump(report, f, indent=2)
+
+
+def main(argv: list[str] | None = None) -> int:
+  failed_pictures: list[str] = []
+
+  def picture_failed(what: str, error: Exception) -> None:
+    message = f"{what}: {error}"
+    failed_pictures.append(message)
+    print(f"error: {message}", file=sys.stderr)
+
+  # ---- checks that need no compile: a bad checkpoint or flag stops here with exit code 2 ----
+  try:
+    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    video_size = _video_size(args.video_size)
+    directory, step, _ = checkpoint_lib.read_meta(args.checkpoint)
+    actors = ACTORS if args.mode == "both" else (args.mode,)
+    render_actor = args.render_actor or actors[0]
+    if render_actor not in actors and (args.render or args.video):
+      raise config_lib.ConfigError(f"--render_actor {render_actor} is not evaluated with "
+                                   f"--mode {args.mode}")
+    if args.render and not args.render.lower().endswith((".html", ".htm")):
+      raise config_lib.ConfigError(f"--render {args.render}: the viewer is a web page; name it "
+                                   f"*.html")
+    if args.video:
+      render_lib.check_video_path(args.video)
+  except (config_lib.ConfigError, CheckpointError, render_lib.RenderError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+  if args.video:  # MuJoCo reads MUJOCO_GL at import, so the GL backend is picked before brax
+    try:
+      backend = render_lib.select_gl_backend()
+      print(f"video: rendering with MUJOCO_GL={backend}")
+    except render_lib.RenderError as e:
+      picture_failed(f"--video {args.video}", e)
+      args.video = None
+
+  _enable_compilation_cache()
+  import jax
+
+  from tpo_jax import envs
+
+  try:
+    agent = load_agent(os.path.join(directory, str(step)))
+    episode_length = args.episode_length or agent.config.episode_length
+    env = envs.load(agent.config.env, episode_length)
+    _check_env(agent, env)
+    act_fns, search = {}, None
+    if "policy" in actors:
+      act_fns["policy"] = policy_actor(agent)
+    if "search" in actors:
+      overrides = {"temperature_mode": args.temperature_mode,
+                   "dirichlet_weight": args.dirichlet_weight}
+      for name in ("num_simulations", "num_actions"):
+        if getattr(args, name) is not None:
+          overrides[name] = getattr(args, name)
+      search = search_config(agent, overrides)
+      act_fns["search"] = search_actor(agent, env, search)
+  except (config_lib.ConfigError, CheckpointError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+  if (args.render or args.video) and not render_lib.can_render(env):
+    for flag, path in (("--render", args.render), ("--video", args.video)):
+      if path:
+        picture_failed(f"{flag} {path}", render_lib.RenderError(
+            f"env {env.name} has no MuJoCo model to draw (only the MJX tasks render)"))
+    args.render = args.video = None
+
+  batch_size = min(args.batch_size or args.episodes, args.episodes)
+  report = {
+      "checkpoint": agent.checkpoint,
+      "step": agent.step,
+      "env": env.name,
+      "episodes": args.episodes,
+      "episode_length": episode_length,
+      "seed": args.seed,
+      "batch_size": batch_size,
+      "device": str(jax.devices()[0].platform),
+  }
+  if search is not None:
+    report["search_config"] = dataclasses.asdict(search)
+  print(f"evaluating {env.name} from {agent.checkpoint}: {args.episodes} episodes of up to "
+        f"{episode_length} steps per actor ({', '.join(actors)})", flush=True)
+  key = jax.random.PRNGKey(args.seed)
+  frames = None
+  for actor in actors:
+    record = actor == render_actor and bool(args.render or args.video)
+    result = evaluate_actor(env, act_fns[actor], key, args.episodes, batch_size, record)
+    if record:
+      frames = result["frames"]
+      report["pictured"] = {"actor": actor, "episode": 0, "return": result["returns"][0],
+                            "length": result["lengths"][0]}
+    del result["frames"]
+    report[actor] = result
+  out = args.out or os.path.join(os.path.dirname(directory), f"eval-{step}.json")
+  print(_table(report, f"{env.name}, step {step}, {args.episodes} episodes, seed {args.seed}"))
+  _write_json(out, report)
+
+  # ---- pictures: a failure here leaves the results written and exits with code 3 ----
+  pictures = {}
+  if frames is not None:
+    pictured = report["pictured"]
+    title = (f"{env.name} · {pictured['actor']} · checkpoint {step} · return "
+             f"{pictured['return']:.1f} over {pictured['length']} steps")
+    dt = float(env.dt)
+    if args.render:
+      try:
+        pictures["html"] = render_lib.save_html(args.render, env.sys, frames, dt, title,
+                                                args.viewer)
+        print(f"viewer: {pictures['html']} ({args.viewer}, {frames.num_frames} frames)")
+      except Exception as e:  # a picture must not lose the results above
+        picture_failed(f"--render {args.render}", e)
+    if args.video:
+      try:
+        pictures["video"] = render_lib.write_video(args.video, env.sys.mj_model, frames, dt,
+                                                   *video_size)
+        print(f"video: {pictures['video']['path']} ({pictures['video']['frames']} frames at "
+              f"{pictures['video']['fps']:.1f} fps)")
+      except Exception as e:
+        picture_failed(f"--video {args.video}", e)
+  if pictures or failed_pictures:
+    report["pictures"] = {**pictures, "errors": failed_pictures}
+    _write_json(out, report)
+  print(f"results: {os.path.abspath(out)}")
+  return EXIT_PICTURE_FAILED if failed_pictures else 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
