@@ -50,14 +50,11 @@ def test_mjx_env_resets_and_steps_under_jit(name):
   b = 2
   keys = jax.random.split(jax.random.PRNGKey(0), b)
 
-  @jax.jit
-  def run(keys):
-    s = jax.vmap(env.reset)(keys)
-    a = jax.random.uniform(keys[0], (b, env.action_size), minval=-1, maxval=1)
-    s = jax.vmap(env.step)(s, a)
-    return jax.vmap(env.step)(s, -a)
-
-  s = run(keys)
+  # Reset and step are jitted apart, so each is compiled once (MJX compiles dominate on CPU).
+  step = jax.jit(jax.vmap(env.step))
+  s = jax.jit(jax.vmap(env.reset))(keys)
+  a = jax.random.uniform(keys[0], (b, env.action_size), minval=-1, maxval=1)
+  s = step(step(s, a), -a)
   assert s.obs.shape == (b, env.observation_size)
   assert np.all(np.isfinite(s.obs)) and np.all(np.isfinite(s.reward))
   np.testing.assert_array_equal(s.time, [2, 2])
