@@ -100,7 +100,8 @@ def run(env, policy, value, root_state, actions_by_slot, noise, config):
 
   def make_node(state, value_estimate, slot):
     actions = np.asarray(actions_by_slot[slot], np.float64)
-    node = Node(state, value_estimate, actions, priors_of(policy, obs(state), actions, config.prior))
+    priors = priors_of(policy, obs(state), actions, config.prior)
+    node = Node(state, value_estimate, actions, priors)
     if not lazy:
       for k in range(len(actions)):
         step_edge(node, k)

@@ -1,8 +1,16 @@
-"""Tests of the tree search on the tiny point env (CPU, no MJX)."""
+"""Tests of the tree search on the tiny point env (CPU, no MJX).
+
+XLA's CPU compiler takes seconds per search program, so the tests are built to compile few:
+a handful of shared SearchConfigs, a hand-made policy and value whose coefficients are arguments
+(`theta`) so that one compiled search serves them all, roots made in NumPy, and "rbg" PRNG keys
+(threefry's CPU kernels alone cost ~1.5 s of compilation per program; the search does not care
+which key implementation it gets). Every search runs under `jax.debug_nans`.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import chex
 import jax
@@ -18,41 +26,73 @@ from tpo_jax.tree import Tree
 
 ENV = envs.PointEnv(action_size=2, episode_length=10)
 
+# The policy is deliberately poor: its mean pushes half as hard as the optimum a* = clip(-4p, -1, 1)
+# would, so the search has work to do. ZERO_THETA makes every sample the same action and every
+# value 0, so all Qs of a node tie.
+THETA = {"gain": -0.5, "std0": 0.6, "std1": 0.1, "value_scale": -3.0}
+ZERO_THETA = {"gain": 0.0, "std0": networks.MIN_STD, "std1": 0.0, "value_scale": 0.0}
 
-# A fixed, hand-made policy and value (JAX and NumPy twins). The policy is deliberately poor: its
-# mean pushes half as hard as the optimum a* = clip(-4 p, -1, 1), so the search has work to do.
-def policy_fn(obs):
-  return -0.5 * obs, 0.6 + 0.1 * jnp.tanh(obs)
+
+def policy_fn(theta, obs):
+  return theta["gain"] * obs, theta["std0"] + theta["std1"] * jnp.tanh(obs)
 
 
-def value_fn(obs):
-  return -3.0 * jnp.mean(jnp.square(obs), axis=-1)
+def value_fn(theta, obs):
+  return theta["value_scale"] * jnp.mean(jnp.square(obs), axis=-1)
 
 
 def np_policy(obs):
-  return -0.5 * obs, 0.6 + 0.1 * np.tanh(obs)
+  return THETA["gain"] * obs, THETA["std0"] + THETA["std1"] * np.tanh(obs)
 
 
 def np_value(obs):
-  return -3.0 * float(np.mean(np.square(obs)))
+  return THETA["value_scale"] * float(np.mean(np.square(obs)))
 
 
-def make_roots(key, batch_size, env=ENV, time=0, scale=1.0):
-  roots = jax.vmap(env.reset)(jax.random.split(key, batch_size))
-  return roots.replace(obs=roots.obs * scale, core=roots.core * scale, time=roots.time + time)
+def key(seed):
+  return jax.random.key(seed, impl="rbg")
+
+
+@functools.cache
+def _compiled(config: SearchConfig):
+  def fn(theta, roots, key):
+    policy, value = functools.partial(policy_fn, theta), functools.partial(value_fn, theta)
+    return search_lib.search(policy, value, ENV.step, roots, key, config)
+
+  return jax.jit(fn)
+
+
+@pytest.fixture(autouse=True)
+def _debug_nans():
+  """A NaN anywhere in a search raises."""
+  with jax.debug_nans(True):
+    yield
+
+
+def run(config, roots, seed=0, theta=THETA):
+  return jax.device_get(_compiled(config)(theta, roots, key(seed)))
+
+
+BATCH = 16  # one batch size everywhere: a new shape would be a new compilation
+
+
+def make_roots(seed, batch_size=BATCH, time=0, positions=None):
+  """Point-env states: p ~ U[-1, 1]^2 (as PointEnv.reset) unless given, at episode time `time`."""
+  if positions is None:
+    positions = np.random.default_rng(seed).uniform(-1.0, 1.0, (batch_size, 2))
+  p = np.asarray(positions, np.float32)
+  zeros = np.zeros(p.shape[0], np.float32)
+  times = np.broadcast_to(np.asarray(time, np.int32), zeros.shape)
+  return envs.EnvState(p, p, zeros, zeros, zeros, times)
 
 
 def edge_roots():
-  """Roots that exercise termination (near |p| = 2) and truncation (one step from the limit)."""
-  obs = jnp.array([[1.9, -0.3], [0.2, 0.4], [-1.95, 1.8], [0.5, -0.5]], jnp.float32)
-  time = jnp.array([0, ENV.episode_length - 1, ENV.episode_length - 2, 3], jnp.int32)
-  zeros = jnp.zeros(4, jnp.float32)
-  return envs.EnvState(obs, obs, zeros, zeros, zeros, time)
-
-
-def run(config, roots, key=jax.random.PRNGKey(0), env=ENV, policy=policy_fn, value=value_fn):
-  fn = jax.jit(lambda r, k: search_lib.search(policy, value, env.step, r, k, config))
-  return jax.device_get(fn(roots, key))
+  """Roots whose subtrees terminate (|p| near 2) or truncate (one or two steps from the limit)."""
+  edges = [[1.9, -0.3], [0.2, 0.4], [-1.95, 1.8], [0.5, -0.5]]
+  positions = np.concatenate([edges, np.random.default_rng(1).uniform(-2, 2, (BATCH - 4, 2))])
+  t = ENV.episode_length
+  time = np.concatenate([[0, t - 1, t - 2, 3], np.arange(BATCH - 4) % t])
+  return make_roots(0, positions=positions, time=time)
 
 
 def check_invariants(tree: Tree, num_simulations: int) -> None:
@@ -61,7 +101,7 @@ def check_invariants(tree: Tree, num_simulations: int) -> None:
     visits, children = tree.node_visits[b], tree.children_visits[b]
     created = np.flatnonzero(visits > 0)
     assert created[0] == Tree.ROOT_INDEX
-    # Every simulation but a dropped collision adds one visit to the root.
+    # Every simulation but a dropped collision adds one visit to the root's children.
     assert 1 <= children[Tree.ROOT_INDEX].sum() <= num_simulations
     for j in created:
       assert visits[j] == 1 + children[j].sum(), (b, j)
@@ -81,25 +121,30 @@ def check_invariants(tree: Tree, num_simulations: int) -> None:
 
 
 # ------------------------------------------------------------------------------------------------
-# 1. Agreement with the NumPy reference.
+# 1. Agreement with the NumPy reference (and the invariants of the same trees).
 
-REFERENCE_CONFIGS = [
-    SearchConfig(num_simulations=16, num_actions=8),
-    SearchConfig(num_simulations=16, num_actions=8, state_storage="nodes", prior="uniform"),
-    SearchConfig(num_simulations=24, num_actions=4, expand="lazy", temperature_mode="greedy"),
-    SearchConfig(num_simulations=12, num_actions=1),
-    SearchConfig(num_simulations=32, num_actions=32, c_puct=0.5, discount=0.9),
-]
+REFERENCE_CONFIGS = {
+    "all-edges-density-noise": SearchConfig(num_simulations=16, num_actions=8, temperature=0),
+    # Also the S = 16 point of the concentration test.
+    "all-nodes-uniform": SearchConfig(
+        num_simulations=16, num_actions=8, state_storage="nodes", prior="uniform", c_puct=1.0,
+        dirichlet_weight=0.0, temperature=0,
+    ),
+    "lazy-density": SearchConfig(
+        num_simulations=24, num_actions=4, expand="lazy", c_puct=0.5, discount=0.9,
+        dirichlet_weight=0.0, temperature_mode="greedy",
+    ),
+}
 
 
-@pytest.mark.parametrize("config", REFERENCE_CONFIGS, ids=lambda c: f"{c.expand}-{c.prior}")
+@pytest.mark.parametrize("name", REFERENCE_CONFIGS)
 @pytest.mark.parametrize("where", ["random", "edges"])
-def test_matches_numpy_reference(config, where):
-  config = dataclasses.replace(config, temperature_mode="greedy")
-  roots = make_roots(jax.random.PRNGKey(3), 4) if where == "random" else edge_roots()
-  out = run(config, roots, key=jax.random.PRNGKey(7))
+def test_matches_numpy_reference(name, where):
+  config = REFERENCE_CONFIGS[name]
+  roots = make_roots(3) if where == "random" else edge_roots()
+  out = run(config, roots, seed=7)
   np_env = reference_mcts.PointEnv(ENV.action_size, ENV.episode_length, ENV.dt)
-  for b in range(roots.obs.shape[0]):
+  for b in range(BATCH):
     state = (np.asarray(roots.core[b], np.float64), int(roots.time[b]))
     ref = reference_mcts.run(
         np_env, np_policy, np_value, state, out.tree.children_actions[b], out.dirichlet_noise[b],
@@ -112,46 +157,50 @@ def test_matches_numpy_reference(config, where):
     np.testing.assert_allclose(out.std[b], ref["std"], rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(out.root_value[b], ref["root_value"], rtol=1e-4, atol=1e-5)
     assert out.tree.node_visits[b, Tree.ROOT_INDEX] == ref["root_visits"]
-
-
-def test_storages_agree():
-  """Keeping children states or re-stepping from node states gives the same search."""
-  roots = make_roots(jax.random.PRNGKey(1), 8)
-  a = run(SearchConfig(state_storage="edges"), roots)
-  b = run(SearchConfig(state_storage="nodes"), roots)
-  np.testing.assert_array_equal(a.visits, b.visits)
-  np.testing.assert_allclose(a.children_q, b.children_q, rtol=1e-6)
-  assert a.tree.states.obs.shape == (8, 33, 32, 2) and b.tree.states.obs.shape == (8, 33, 2)
+  check_invariants(out.tree, config.num_simulations)
+  assert np.all(out.visits.sum(-1) == config.num_simulations)
+  # Eq. (3) by hand: mu_TS is the visit-weighted mean of the root's children.
+  weights = out.visits / config.num_simulations
+  np.testing.assert_allclose(
+      out.mean, np.einsum("bk,bka->ba", weights, out.children_actions), rtol=1e-5, atol=1e-6
+  )
 
 
 # ------------------------------------------------------------------------------------------------
 # 2. The search improves on the policy where the answer is known.
 
 
-def _one_step_reward(env, obs, action):
-  p = obs + env.dt * jnp.clip(action, -1.0, 1.0)
-  return -jnp.sum(jnp.square(p), axis=-1) / env.action_size
+def one_step_reward(obs, actions):
+  position = obs + ENV.dt * np.clip(actions, -1.0, 1.0)
+  return -np.mean(np.square(position), axis=-1), position
 
 
 def test_search_beats_policy_mean_and_concentrates():
-  roots = make_roots(jax.random.PRNGKey(5), 64, scale=0.5)
-  policy_mean, _ = policy_fn(roots.obs)
-  best = ENV.best_action(roots.obs)
+  batch = BATCH
   fractions = []
-  for s in (8, 32, 128):
-    config = SearchConfig(num_simulations=s, dirichlet_weight=0.0, temperature_mode="greedy")
+  for s in (16, 512):
+    # c_puct = 1 suits this env's reward scale (~0.1 per step); see docs/search.md.
+    config = dataclasses.replace(REFERENCE_CONFIGS["all-nodes-uniform"], num_simulations=s)
+    # A full-depth search from the start of an episode plays better than the policy mean.
+    roots = make_roots(5)
     out = run(config, roots)
-    searched = _one_step_reward(ENV, roots.obs, out.action)
-    assert jnp.mean(searched) > jnp.mean(_one_step_reward(ENV, roots.obs, policy_mean))
-    distance = jnp.linalg.norm(out.action - best, axis=-1)
-    assert jnp.mean(distance) < jnp.mean(jnp.linalg.norm(policy_mean - best, axis=-1))
-    # The best child: the sampled action with the best true one-step reward.
-    rewards = _one_step_reward(ENV, roots.obs[:, None], out.children_actions)
-    best_child = jnp.argmax(rewards, axis=-1)
-    fraction = out.visits[jnp.arange(64), best_child] / s
-    fractions.append(float(jnp.mean(fraction)))
-  assert fractions[0] < fractions[1] < fractions[2], fractions
-  assert fractions[2] > 0.5, fractions
+    policy_mean = THETA["gain"] * roots.obs
+    reward = np.mean(one_step_reward(roots.obs, out.action)[0])
+    mean_reward = np.mean(one_step_reward(roots.obs, policy_mean)[0])
+    assert reward > mean_reward + 0.05, (reward, mean_reward)
+    best = np.clip(-roots.obs / ENV.dt, -1.0, 1.0)  # PointEnv.best_action
+    assert np.mean(np.abs(out.action - best)) < np.mean(np.abs(policy_mean - best))
+    # One step before the time limit every child is truncated: the root is a K-armed bandit with
+    # known arms Q_k = r(s, a_k) + gamma v(s'_k), and PUCT's visits concentrate on the best arm.
+    roots = make_roots(5, time=ENV.episode_length - 1)
+    out = run(config, roots)
+    reward, position = one_step_reward(roots.obs[:, None], out.children_actions)
+    arms = reward + config.discount * THETA["value_scale"] * np.mean(np.square(position), -1)
+    np.testing.assert_allclose(out.children_q, arms, rtol=1e-5, atol=1e-6)
+    best_child = np.argmax(arms, axis=-1)
+    fractions.append(np.mean(out.visits[np.arange(batch), best_child] / s))
+  assert fractions[1] > fractions[0] + 0.1 and fractions[1] > 0.7, fractions
+  assert np.mean(out.action_index == best_child) > 0.9
 
 
 # ------------------------------------------------------------------------------------------------
@@ -159,91 +208,74 @@ def test_search_beats_policy_mean_and_concentrates():
 
 
 def test_batch_elements_are_independent():
-  config = SearchConfig(num_simulations=16, num_actions=8)
-  roots = make_roots(jax.random.PRNGKey(2), 4)
-  other = make_roots(jax.random.PRNGKey(9), 4, time=3)
-  mixed = jax.tree.map(lambda a, b: a.at[0].set(b[0]), other, roots)
+  config = REFERENCE_CONFIGS["all-edges-density-noise"]
+  roots, other = make_roots(2), make_roots(9, time=3)
+  mixed = jax.tree.map(lambda a, b: np.concatenate([a[:1], b[1:]]), roots, other)
   a, b = run(config, roots), run(config, mixed)
-  for field in ("visits", "children_q", "mean", "std", "action"):
+  for field in ("visits", "children_q", "mean", "std", "action", "root_value"):
     np.testing.assert_array_equal(getattr(a, field)[0], getattr(b, field)[0])
   assert not np.array_equal(a.visits[1:], b.visits[1:])
 
 
 def test_make_search_fn_traces_once():
   net = networks.make_networks(ENV.observation_size, ENV.action_size)
-  params = net.init(jax.random.PRNGKey(0))
+  # Random weights of the right shapes (NumPy: running flax's initialisers eagerly compiles a lot).
+  rng = np.random.default_rng(0)
+  shapes = jax.eval_shape(net.init, key(0))
+  params = jax.tree.map(lambda x: rng.normal(0.0, 0.5, x.shape).astype(x.dtype), shapes)
   stats = normalizer.init(ENV.observation_size)
-  search_fn = search_lib.make_search_fn(ENV, net, SearchConfig(num_simulations=8, num_actions=4))
-  traced = jax.jit(chex.assert_max_traces(search_fn, n=1))
+  config = SearchConfig(num_simulations=8, num_actions=4, dirichlet_weight=0.0)
+  traced = jax.jit(chex.assert_max_traces(search_lib.make_search_fn(ENV, net, config), n=1))
   for seed in range(3):
-    key = jax.random.PRNGKey(seed)
-    roots = make_roots(key, 5)
-    params = jax.tree.map(lambda x: x + 0.01, params)
-    stats = normalizer.update(stats, roots.obs)
-    out = traced(params, stats, roots, key)
-  chex.assert_shape(out.action, (5, 2))
-  chex.assert_shape(out.visits, (5, 4))
-  assert int(out.visits.sum()) == 5 * 8
+    roots = make_roots(seed)
+    stats = normalizer.RunningStats(stats.count + 1.0, stats.mean + 0.1, stats.m2 + 0.5)
+    out = traced(params, stats, roots, key(seed))
+  chex.assert_shape((out.action, out.mean, out.std), (BATCH, 2))
+  chex.assert_shape((out.visits, out.children_q, out.priors), (BATCH, 4))
+  chex.assert_shape(out.children_actions, (BATCH, 4, 2))
+  assert int(out.visits.sum()) == BATCH * 8
 
 
 # ------------------------------------------------------------------------------------------------
-# 5-6. No NaN at the edges; the tree's invariants.
+# 5-6. Edge cases (no NaN: see the autouse fixture); parallel simulations; invariants.
 
-EDGE_CASE_CONFIGS = [
-    SearchConfig(num_simulations=1, num_actions=32),  # most children never visited
-    SearchConfig(num_simulations=8, num_actions=1),  # K = 1
-    SearchConfig(num_simulations=8, num_actions=1, parallel_simulations=4),  # forced collisions
-    SearchConfig(num_simulations=16, num_actions=4, expand="lazy", parallel_simulations=4),
-    SearchConfig(num_simulations=16, num_actions=8, prior="uniform", temperature_mode="softmax"),
-]
-
-
-@pytest.mark.parametrize("config", EDGE_CASE_CONFIGS)
-def test_no_nan_at_edge_cases(config):
-  zero_std = lambda obs: (jnp.zeros_like(obs), jnp.full_like(obs, networks.MIN_STD))
-  with jax.debug_nans(True):
-    for roots in (edge_roots(), make_roots(jax.random.PRNGKey(4), 4, time=ENV.episode_length)):
-      for policy, value in ((policy_fn, value_fn), (zero_std, lambda obs: jnp.zeros(obs.shape[0:-1]))):
-        out = run(config, roots, policy=policy, value=value)
-        for leaf in jax.tree.leaves(out):
-          assert not np.any(np.isnan(leaf))
-        check_invariants(out.tree, config.num_simulations)
+EDGE_CONFIGS = {
+    # P = 4 with K = 8: a round's leaves are distinct edges, so no simulation is dropped.
+    "parallel": SearchConfig(
+        num_simulations=16, num_actions=8, parallel_simulations=4, dirichlet_weight=0.0,
+        temperature_mode="softmax", temperature=1.0,
+    ),
+    # K = 1 and P = 4: a fresh node has one edge, so some simulations collide and are dropped.
+    "lazy-parallel-k1": SearchConfig(
+        num_simulations=8, num_actions=1, expand="lazy", parallel_simulations=4,
+        dirichlet_weight=0.0, virtual_loss=3.0,
+    ),
+}
 
 
-INVARIANT_CONFIGS = [
-    SearchConfig(),
-    SearchConfig(state_storage="nodes"),
-    SearchConfig(expand="lazy"),
-    SearchConfig(parallel_simulations=4),
-    SearchConfig(parallel_simulations=8, virtual_loss=3.0),
-    SearchConfig(parallel_simulations=32, virtual_loss=0.0),
-    SearchConfig(expand="lazy", parallel_simulations=8, num_actions=8),
-]
-
-
-@pytest.mark.parametrize("config", INVARIANT_CONFIGS)
-def test_tree_invariants(config):
-  env = envs.PointEnv(action_size=2, episode_length=4)  # deep trees hit the time limit
-  out = run(config, make_roots(jax.random.PRNGKey(6), 8, env=env), env=env)
-  check_invariants(out.tree, config.num_simulations)
-  root_visits = out.tree.node_visits[:, Tree.ROOT_INDEX]
-  np.testing.assert_array_equal(root_visits, 1 + out.visits.sum(-1))
-  if config.parallel_simulations == 1 or config.num_actions >= config.parallel_simulations:
-    # Collisions only happen when a node has fewer free edges than the round's simulations.
-    np.testing.assert_array_equal(out.visits.sum(-1), config.num_simulations)
-  # Eq. (3): mu_TS is the visit-weighted mean of the root's children.
-  weights = out.visits / out.visits.sum(-1, keepdims=True)
-  np.testing.assert_allclose(
-      out.mean, np.einsum("bk,bka->ba", weights, out.children_actions), rtol=1e-5, atol=1e-6
-  )
-
-
-def test_parallel_simulations_spread_over_the_tree():
-  """With P > 1 the round's leaves are distinct edges, so no simulation is lost when K >= P."""
-  config = SearchConfig(num_simulations=32, parallel_simulations=8)
-  out = run(config, make_roots(jax.random.PRNGKey(8), 4))
-  assert np.all(out.visits.sum(-1) == 32)
-  assert np.all(out.tree.node_visits > 0, axis=-1).sum() == 4  # every slot holds a node
+@pytest.mark.parametrize("name", EDGE_CONFIGS)
+def test_edge_cases_and_invariants(name):
+  """Done states, equal Qs, zero-width policies, K = 1, collisions: no NaN, invariants hold."""
+  config = EDGE_CONFIGS[name]
+  cases = [
+      make_roots(4),  # ordinary
+      edge_roots(),  # terminations and truncations in the tree
+      make_roots(4, time=ENV.episode_length),  # every child truncated
+  ]
+  for theta in (THETA, ZERO_THETA):  # ZERO_THETA: equal Qs, zero-width policy
+    for roots in cases:
+      out = run(config, roots, theta=theta)
+      for leaf in jax.tree.leaves(out):
+        assert not np.any(np.isnan(leaf))
+      check_invariants(out.tree, config.num_simulations)
+      root_visits = out.tree.node_visits[:, Tree.ROOT_INDEX]
+      np.testing.assert_array_equal(root_visits, 1 + out.visits.sum(-1))
+  out = run(config, cases[0])
+  if config.num_actions >= config.parallel_simulations:
+    assert np.all(out.visits.sum(-1) == config.num_simulations)
+    assert np.all(out.tree.node_visits > 0)  # every slot holds a node: no lost simulation
+  else:
+    assert np.all(out.visits.sum(-1) < config.num_simulations)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -251,15 +283,17 @@ def test_parallel_simulations_spread_over_the_tree():
 
 
 def test_decision_temperature():
-  config = SearchConfig(num_simulations=32, num_actions=8)
-  out = run(config, make_roots(jax.random.PRNGKey(0), 1))
-  tree = jax.tree.map(jnp.asarray, out.tree)
-  keys = jax.random.split(jax.random.PRNGKey(1), 4000)
+  out = run(REFERENCE_CONFIGS["all-edges-density-noise"], make_roots(0))
+  config = SearchConfig(num_simulations=16, num_actions=8)  # threshold, tau = 5
+  tree = jax.tree.map(lambda x: jnp.asarray(x[:1]), out.tree)
+  keys = jax.random.split(key(1), 4000)
   decide = jax.jit(jax.vmap(lambda t, k: search_lib._decide(tree, t, k, config)[0], (None, 0)))
   visits = out.visits[0]
-  early = np.bincount(np.asarray(decide(jnp.array([0]), keys))[:, 0], minlength=8)
+  # While time < tau the child is sampled with probability N_k / N.
+  early = np.bincount(np.asarray(decide(jnp.array([4]), keys))[:, 0], minlength=8)
   np.testing.assert_allclose(early / 4000, visits / visits.sum(), atol=0.03)
-  late = np.asarray(decide(jnp.array([int(config.temperature)]), keys))
+  # From time tau on it is the most visited child (the greedy pick of the search).
+  late = np.asarray(decide(jnp.array([5]), keys))
   assert np.all(late == out.action_index[0]) and visits[out.action_index[0]] == visits.max()
 
 
@@ -274,6 +308,7 @@ def test_decision_temperature():
         {"state_storage": "disk"},
         {"temperature_mode": "softmax", "temperature": 0.0},
         {"dirichlet_weight": 1.5},
+        {"c_puct": -1.0},
     ],
 )
 def test_config_validation(kwargs):
@@ -285,4 +320,7 @@ def test_config_defaults_are_table_2():
   c = SearchConfig()
   assert (c.num_simulations, c.num_actions, c.c_puct) == (32, 32, 3.0)
   assert (c.dirichlet_alpha, c.dirichlet_weight, c.discount, c.temperature) == (1.75, 0.5, 0.99, 5)
-  assert hash(c) == hash(SearchConfig())
+  assert (c.prior, c.expand, c.parallel_simulations, c.temperature_mode) == (
+      "density", "all", 1, "threshold"
+  )
+  assert hash(c) == hash(SearchConfig()) and c.num_nodes == 33

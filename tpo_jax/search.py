@@ -6,12 +6,13 @@ actions from pi(.|s_leaf) and stepping all of them in one batched env call, and 
 value up the path (Eq. 2). The played action is the most visited root child; mu_TS (Eq. 3) and
 sigma_TS are the visit-weighted mean and spread of the root's children, the targets of Eq. (8).
 
-Every simulation calls the env exactly once on the whole batch, unconditionally: B x K states with
-expand="all" (B x P x K with P parallel simulations), B x P with expand="lazy". Leaves that must
-not be expanded (terminal, truncated, dropped) are stepped too and their results are masked, since
-under vmap a `cond` would run both branches anyway. Tree bookkeeping is vmapped per tree
-(`tree.py`); the env and the networks see the whole batch. See docs/search.md for every choice
-the paper leaves open.
+Every round of P simulations (P = 1 is the paper) calls the env exactly once on the whole batch,
+unconditionally: B x P x K states with expand="all", B x P with expand="lazy" (state_storage=
+"nodes" adds one B x P call that re-derives the leaves' states). Leaves that must not be expanded
+(terminal, truncated, dropped) are stepped too and their results are masked, since under vmap a
+`cond` would run both branches anyway. The root's expansion is one more B x K call. Selection and
+backup are vmapped per tree (`tree.py`); the env and the networks see the whole batch. See
+docs/search.md for every choice the paper leaves open.
 
 Letters: B envs, S simulations, P parallel simulations, N = S + 1 nodes, K children per node,
 A action dims, O observation size.
@@ -134,11 +135,13 @@ def _step(step_fn: StepFn, states: EnvState, actions: jax.Array) -> EnvState:
   return jax.vmap(jax.vmap(step_fn))(states, actions)
 
 
-def _sample(policy_fn: PolicyFn, obs: jax.Array, key: jax.Array, config: SearchConfig):
-  """K actions from pi(.|s) for every state obs [..., O] and their priors over the K samples."""
+def _sample(policy_fn: PolicyFn, obs: jax.Array, noise: jax.Array, config: SearchConfig):
+  """K actions a_k = mean + std * noise_k from pi(.|s) for every state obs [..., O], and priors.
+
+  Args: noise [..., K, A] standard normal draws. Returns (actions [..., K, A], priors [..., K]).
+  """
   mean, std = policy_fn(obs)  # [..., A]
   k = config.num_actions
-  noise = jax.random.normal(key, mean.shape[:-1] + (k, mean.shape[-1]))
   actions = mean[..., None, :] + std[..., None, :] * noise  # [..., K, A]
   if config.prior == "density":
     log_prob = networks_lib.gaussian_log_prob(mean[..., None, :], std[..., None, :], actions)
@@ -148,27 +151,41 @@ def _sample(policy_fn: PolicyFn, obs: jax.Array, key: jax.Array, config: SearchC
   return actions, priors
 
 
-def _expand_all(policy_fn, value_fn, step_fn, states: EnvState, key, config: SearchConfig):
+def _worst_finite(rewards: jax.Array, mask) -> jax.Array:
+  """min over the last axis of the finite rewards where `mask`, 0 if there are none."""
+  worst = jnp.min(jnp.where(mask & jnp.isfinite(rewards), rewards, jnp.inf), axis=-1)
+  return jnp.where(jnp.isfinite(worst), worst, 0.0)
+
+
+def _sanitize(children: EnvState, value_fn: ValueFn, worst: jax.Array, config: SearchConfig):
+  """(reward, discount, value, done) of stepped children, safe against broken physics.
+
+  A child whose reward or observation is not finite (exploding physics) counts as terminated, with
+  the reward `worst` (the worst finite reward of its siblings): never expanded, never preferred to
+  a finite sibling, and no NaN reaches the statistics.
+  """
+  finite = jnp.isfinite(children.reward) & jnp.all(jnp.isfinite(children.obs), axis=-1)
+  reward = jnp.where(finite, children.reward, worst)
+  terminated = (children.terminated > 0) | ~finite
+  value = jnp.where(terminated, 0.0, value_fn(jnp.where(finite[..., None], children.obs, 0.0)))
+  discount = jnp.where(terminated, 0.0, config.discount)
+  return reward, discount, value, terminated | (children.truncated > 0)
+
+
+def _expand_all(policy_fn, value_fn, step_fn, states: EnvState, noise, config: SearchConfig):
   """Draws K actions at each state ([B, M]) and steps them all in one call ([B, M*K]).
 
   Returns the Expansion ([B, M, K]) and the children's states ([B, M, K, ...]).
   """
   b, m = states.obs.shape[:2]
   k = config.num_actions
-  actions, priors = _sample(policy_fn, states.obs, key, config)
+  actions, priors = _sample(policy_fn, states.obs, noise, config)
   repeated = jax.tree.map(lambda x: jnp.repeat(x, k, axis=1), states)
   flat = _step(step_fn, repeated, actions.reshape(b, m * k, -1))
   children = jax.tree.map(lambda x: x.reshape((b, m, k) + x.shape[2:]), flat)
-  alive = 1.0 - children.terminated
-  expansion = Expansion(
-      actions=actions,
-      priors=priors,
-      rewards=children.reward,
-      discounts=config.discount * alive,
-      values=value_fn(children.obs) * alive,
-      done=children.done > 0,
-  )
-  return expansion, children
+  worst = _worst_finite(children.reward, True)[..., None]  # over the K siblings
+  reward, discount, value, done = _sanitize(children, value_fn, worst, config)
+  return Expansion(actions, priors, reward, discount, value, done), children
 
 
 def _gather(tree_of_arrays, *indices):
@@ -186,33 +203,15 @@ def _write_block(buffer, block, start):
   )
 
 
-def _apply_round(tree: Tree, first, node, action, leaf_value, edge, expansion, create, valid, lazy):
-  """For one tree: adds the round's new nodes first + p and backs up its P simulations in order.
-
-  Args: node, action, leaf_value, create, valid [P]; edge (reward, discount, value, done) [P] is
-  what stepping the leaf edge revealed (expand="lazy" only); expansion [P, K, ...].
-  """
-
-  def body(p, tree):
-    if lazy:
-      first_visit = valid[p] & (tree.children_visits[node[p], action[p]] == 0)
-      reward, discount, value, done = (x[p] for x in edge)
-      tree = tree_lib.set_edge(tree, node[p], action[p], reward, discount, value, done, first_visit)
-    expansion_p = jax.tree.map(lambda x: x[p], expansion)
-    tree = tree_lib.add_node(
-        tree, first + p, node[p], action[p], leaf_value[p], expansion_p, create[p]
-    )
-    return tree_lib.backup(tree, node[p], action[p], leaf_value[p], valid[p])
-
-  return jax.lax.fori_loop(0, node.shape[0], body, tree)
-
-
 def _select_round(tree: Tree, config: SearchConfig):
   """For one tree: P leaf edges, each selected with the previous ones pending. [P] each."""
+  if config.parallel_simulations == 1:
+    node, action, collision, _ = tree_lib.select(tree, config.c_puct, config.lazy)
+    return node[None], action[None], collision[None]
 
   def body(pending, _):
-    pending, node, action, collision = tree_lib.select(
-        tree, pending, config.c_puct, config.virtual_loss, config.lazy
+    node, action, collision, pending = tree_lib.select(
+        tree, config.c_puct, config.lazy, pending, config.virtual_loss
     )
     return pending, (node, action, collision)
 
@@ -221,11 +220,15 @@ def _select_round(tree: Tree, config: SearchConfig):
   return leaves
 
 
-def _simulate(policy_fn, value_fn, step_fn, config: SearchConfig, rnd, carry):
-  """One round of P simulations on every tree: select, step once, expand, back up."""
-  tree, key = carry
-  key, key_expand = jax.random.split(key)
+def _simulate(policy_fn, value_fn, step_fn, gaussian, config: SearchConfig, rnd, tree: Tree):
+  """One round of P simulations on every tree: select, step once, expand, back up.
+
+  The round creates nodes first..first+P-1 and draws their actions from gaussian[first + p].
+  """
   first = 1 + rnd * config.parallel_simulations
+  noise = jnp.moveaxis(
+      jax.lax.dynamic_slice_in_dim(gaussian, first, config.parallel_simulations), 0, 1
+  )  # [B, P, K, A]
   node, action, collision = jax.vmap(functools.partial(_select_round, config=config))(tree)
   valid = ~collision  # [B, P]
   leaf_action = _gather(tree.children_actions, node, action)  # [B, P, A]
@@ -233,65 +236,65 @@ def _simulate(policy_fn, value_fn, step_fn, config: SearchConfig, rnd, carry):
   if config.lazy:
     # Step only the entered edge. A revisited terminal/truncated edge steps too (masked).
     child = _step(step_fn, _gather(tree.states, node), leaf_action)
-    alive = 1.0 - child.terminated
-    value = value_fn(child.obs) * alive
-    first_visit = _gather(tree.children_visits, node, action) == 0
+    stepped = _gather(tree.children_visits, node) > 0  # [B, P, K] siblings stepped before
+    worst = _worst_finite(_gather(tree.children_rewards, node), stepped)
+    reward, discount, value, done = _sanitize(child, value_fn, worst, config)
+    first_visit = valid & (_gather(tree.children_visits, node, action) == 0)
+    tree = tree_lib.set_edges(tree, node, action, reward, discount, value, done, first_visit)
     leaf_value = jnp.where(first_visit, value, known_value)
-    done = child.done > 0
-    create = valid & first_visit & ~done
-    actions, priors = _sample(policy_fn, child.obs, key_expand, config)
+    create = first_visit & ~done
+    actions, priors = _sample(policy_fn, child.obs, noise, config)
     zeros = jnp.zeros(priors.shape)
     expansion = Expansion(actions, priors, zeros, zeros, zeros, zeros > 0)
-    edge = (child.reward, config.discount * alive, value, done)
     new_states = child
   else:
     if config.stores_children:
       leaf = _gather(tree.states, node, action)
     else:  # Re-derive the leaf's state from its parent's: one more (B x P) env call.
       leaf = _step(step_fn, _gather(tree.states, node), leaf_action)
-    expansion, children = _expand_all(policy_fn, value_fn, step_fn, leaf, key_expand, config)
+    expansion, children = _expand_all(policy_fn, value_fn, step_fn, leaf, noise, config)
     leaf_value = known_value
     create = valid & ~_gather(tree.children_done, node, action)
-    edge = (leaf_value,) * 4  # unused
     new_states = children if config.stores_children else leaf
   # Slots of simulations that create no node get states too; nothing ever reads them.
   tree = tree.replace(states=_write_block(tree.states, new_states, first))
-  apply = functools.partial(_apply_round, lazy=config.lazy)
-  tree = jax.vmap(apply, in_axes=(0, None, 0, 0, 0, 0, 0, 0, 0))(
-      tree, first, node, action, leaf_value, edge, expansion, create, valid
-  )
-  return tree, key
+  tree = tree_lib.add_nodes(tree, first, node, action, leaf_value, expansion, create)
+  return jax.vmap(tree_lib.backup)(tree, node, action, leaf_value, valid)
 
 
-def _init_tree(policy_fn, value_fn, step_fn, root: EnvState, key, config: SearchConfig):
-  """A tree holding the root alone: K sampled children with Dirichlet noise on their priors."""
-  key_sample, key_noise = jax.random.split(key)
-  batch_size, n = root.obs.shape[0], config.num_nodes
-  k = config.num_actions
+def _init_tree(policy_fn, value_fn, step_fn, root: EnvState, gaussian, key, config: SearchConfig):
+  """A tree holding the root alone: K sampled children with Dirichlet noise on their priors.
+
+  Returns (tree, eta [B, K]); eta is uniform when dirichlet_weight = 0.
+  """
+  batch_size, k = root.obs.shape[0], config.num_actions
   states = jax.tree.map(lambda x: x[:, None], root)  # [B, 1, ...]
+  eps = gaussian[0][:, None]  # [B, 1, K, A]
   if config.lazy:
-    actions, priors = _sample(policy_fn, states.obs, key_sample, config)
+    actions, priors = _sample(policy_fn, states.obs, eps, config)
     zeros = jnp.zeros(priors.shape)
     expansion = Expansion(actions, priors, zeros, zeros, zeros, zeros > 0)
   else:
-    expansion, children = _expand_all(policy_fn, value_fn, step_fn, states, key_sample, config)
+    expansion, children = _expand_all(policy_fn, value_fn, step_fn, states, eps, config)
     if config.stores_children:
       states = children  # [B, 1, K, ...]
-  noise = jax.random.dirichlet(key_noise, jnp.full((k,), config.dirichlet_alpha), (batch_size,))
   w = config.dirichlet_weight
-  expansion = expansion.replace(priors=(1 - w) * expansion.priors + w * noise[:, None])
+  if w > 0:
+    alpha = jnp.full((k,), config.dirichlet_alpha)
+    eta = jax.random.dirichlet(key, alpha, (batch_size,))  # [B, K]
+    expansion = expansion.replace(priors=(1 - w) * expansion.priors + w * eta[:, None])
+  else:  # No noise: skip the Gamma sampler, whose rejection loops are slow to compile.
+    eta = jnp.full((batch_size, k), 1.0 / k)
+  n = config.num_nodes
   buffer = jax.tree.map(lambda x: jnp.zeros((batch_size, n) + x.shape[2:], x.dtype), states)
   action_size = expansion.actions.shape[-1]
   tree = tree_lib.empty(batch_size, n, k, action_size, _write_block(buffer, states, 0))
-  raw_value = value_fn(root.obs)  # [B]
-  add_root = functools.partial(
-      tree_lib.add_node, index=Tree.ROOT_INDEX, parent=Tree.NO_PARENT, action=0, create=True
+  no_parent = jnp.full((batch_size, 1), Tree.NO_PARENT, jnp.int32)
+  raw_value = value_fn(root.obs)[:, None]  # [B, 1]
+  tree = tree_lib.add_nodes(
+      tree, Tree.ROOT_INDEX, no_parent, no_parent * 0, raw_value, expansion, no_parent < 0
   )
-  root_expansion = jax.tree.map(lambda x: x[:, 0], expansion)
-  tree = jax.vmap(lambda t, v, e: add_root(t, raw_value=v, expansion=e))(
-      tree, raw_value, root_expansion
-  )
-  return tree, noise
+  return tree, eta
 
 
 def _decide(tree: Tree, root_time: jax.Array, key: jax.Array, config: SearchConfig):
@@ -304,14 +307,12 @@ def _decide(tree: Tree, root_time: jax.Array, key: jax.Array, config: SearchConf
   """
   root = jnp.full(root_time.shape, Tree.ROOT_INDEX)
   q = jax.vmap(functools.partial(tree_lib.qvalues, lazy=config.lazy))(tree, root)
-  pending = jnp.zeros(tree.children_index.shape, jnp.int32)
-  scores = jax.vmap(
-      lambda t, n, p: tree_lib.puct_scores(t, n, p, config.c_puct, 0.0, config.lazy)
-  )(tree, root, pending)
+  puct = functools.partial(tree_lib.puct_scores, c_puct=config.c_puct, lazy=config.lazy)
+  scores = jax.vmap(puct)(tree, root)
   visits = tree.children_visits[:, Tree.ROOT_INDEX]  # [B, K]
   most = visits == jnp.max(visits, axis=-1, keepdims=True)
   greedy = jnp.argmax(jnp.where(most, scores, -jnp.inf), axis=-1)
-  if config.temperature_mode == "greedy":
+  if config.temperature_mode == "greedy" or config.temperature == 0:  # (softmax needs tau > 0)
     return greedy, q
   log_visits = jnp.log(visits.astype(jnp.float32))
   if config.temperature_mode == "softmax":
@@ -341,10 +342,15 @@ def search(
     SearchOutput, shapes in its fields.
   """
   chex.assert_rank(root.obs, 2)
-  key_init, key_loop, key_decide = jax.random.split(key, 3)
-  tree, noise = _init_tree(policy_fn, value_fn, step_fn, root, key_init, config)
-  simulate = functools.partial(_simulate, policy_fn, value_fn, step_fn, config)
-  tree, _ = jax.lax.fori_loop(0, config.num_rounds, simulate, (tree, key_loop))
+  key_actions, key_noise, key_decide = jax.random.split(key, 3)
+  # Every Gaussian draw of the search at once, one [B, K, A] slab per node slot: one RNG call
+  # instead of one per round (and the loop body is cheaper to compile).
+  action_size = jax.eval_shape(policy_fn, root.obs)[0].shape[-1]
+  shape = (config.num_nodes, root.obs.shape[0], config.num_actions, action_size)
+  gaussian = jax.random.normal(key_actions, shape)  # [N, B, K, A]
+  tree, noise = _init_tree(policy_fn, value_fn, step_fn, root, gaussian, key_noise, config)
+  simulate = functools.partial(_simulate, policy_fn, value_fn, step_fn, gaussian, config)
+  tree = jax.lax.fori_loop(0, config.num_rounds, simulate, tree)
 
   index, q = _decide(tree, root.time, key_decide, config)
   visits = tree.children_visits[:, Tree.ROOT_INDEX]

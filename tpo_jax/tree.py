@@ -16,7 +16,8 @@ Conventions (checked by `tests/test_search.py`):
   * An edge whose child is terminal or truncated (children_done) never gets a node; its visits are
     counted on the edge only.
 
-The functions below work on one tree (no B axis); `search.py` vmaps them over the batch.
+`qvalues`, `puct_scores`, `select` and `backup` work on one tree (no B axis) and are vmapped by
+`search.py`; `add_nodes` and `set_edges` write a round's results into the batched tree.
 
 Letters: B envs, N nodes, K children per node, A action dims, P parallel simulations.
 """
@@ -138,7 +139,7 @@ def expandable(tree: Tree, node: jax.Array, lazy: bool) -> jax.Array:
 
 
 def puct_scores(
-    tree: Tree, node: jax.Array, pending: jax.Array, c_puct: float, virtual_loss: float, lazy: bool
+    tree: Tree, node: jax.Array, c_puct: float, lazy: bool, pending=None, virtual_loss: float = 0.0
 ) -> jax.Array:
   """Q + U of Eq. (1) for the K children of `node`, with a virtual loss for pending simulations.
 
@@ -148,15 +149,17 @@ def puct_scores(
   so at a node's first selection U = 0 and the pick is argmax of the one-step lookahead Q.
   Ties go to the lowest index; the K children are i.i.d. samples, so that is an unbiased choice.
 
-  `pending` [N, K] counts the simulations of the current round already routed through each edge
-  (all zero with parallel_simulations = 1, where this is exactly Eq. 1). Each counts as
-  `virtual_loss` extra visits that returned the node's worst child Q, and an expandable edge that
-  is already pending is blocked (-inf) so that one round does not create the same node twice.
+  `pending` [N, K] (parallel simulations only; None is exactly Eq. 1) counts the simulations of
+  the current round already routed through each edge. Each counts as `virtual_loss` extra visits
+  that returned the node's worst child Q, and an expandable edge that is already pending is
+  blocked (-inf), so that one round does not create the same node twice.
 
   Returns: [K] float32.
   """
   q = qvalues(tree, node, lazy)
   visits = tree.children_visits[node].astype(jnp.float32)
+  if pending is None:
+    return q + c_puct * tree.children_priors[node] * jnp.sqrt(jnp.sum(visits)) / (1.0 + visits)
   virtual = virtual_loss * pending[node].astype(jnp.float32)
   total = visits + virtual
   worst = jnp.min(q)
@@ -167,41 +170,132 @@ def puct_scores(
 
 
 def select(
-    tree: Tree, pending: jax.Array, c_puct: float, virtual_loss: float, lazy: bool
+    tree: Tree, c_puct: float, lazy: bool, pending=None, virtual_loss: float = 0.0
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
   """Descends from the root by argmax(Q + U) until an edge without a node.
 
   Args:
-    pending: [N, K] int32 edges taken by earlier simulations of this round.
+    pending: None, or [N, K] int32 edges taken by earlier simulations of this round.
   Returns:
-    (pending with this path added, leaf node [], leaf edge [], collision []): the simulation ends
+    (leaf node [], leaf edge [], collision [], pending with this path added): the simulation ends
     on edge (node, edge); `collision` is true when every edge there was blocked, so the pick is an
     edge another simulation of this round already expands (the caller drops it).
   """
 
   def cond(carry):
-    return ~carry[3]
+    return ~carry[2] & (carry[5] < tree.num_nodes)  # a path has at most N edges
 
   def body(carry):
-    node, _, pending, _, _ = carry
-    scores = puct_scores(tree, node, pending, c_puct, virtual_loss, lazy)
+    node, _, _, _, pending, depth = carry
+    scores = puct_scores(tree, node, c_puct, lazy, pending, virtual_loss)
     action = jnp.argmax(scores).astype(jnp.int32)
-    collision = scores[action] == -jnp.inf
     child = tree.children_index[node, action]
-    pending = pending.at[node, action].add(1)
     is_leaf = child == Tree.UNVISITED
-    return jnp.where(is_leaf, node, child), action, pending, is_leaf, collision
+    collision = jnp.bool_(False)
+    if pending is not None:
+      collision = scores[action] == -jnp.inf
+      pending = pending.at[node, action].add(1)
+    return jnp.where(is_leaf, node, child), action, is_leaf, collision, pending, depth + 1
 
-  init = (jnp.int32(Tree.ROOT_INDEX), jnp.int32(0), pending, jnp.bool_(False), jnp.bool_(False))
-  node, action, pending, _, collision = jax.lax.while_loop(cond, body, init)
-  return pending, node, action, collision
+  root = jnp.int32(Tree.ROOT_INDEX)
+  init = (root, jnp.int32(0), jnp.bool_(False), jnp.bool_(False), pending, jnp.int32(0))
+  node, action, _, collision, pending, _ = jax.lax.while_loop(cond, body, init)
+  return node, action, collision, pending
 
 
-def set_edge(tree: Tree, node, action, reward, discount, value, done, apply) -> Tree:
-  """Writes what stepping edge (node, action) revealed (expand="lazy"), if `apply`."""
+def backup(tree: Tree, node, action, leaf_value, apply) -> Tree:
+  """Backs P simulations up from their leaf edges (node, action) ([P] each) to the root.
+
+  Each leaf edge receives the value of its child, W += v(s'); then every edge and node on the way
+  up receives the return G of the node below it (Eq. 2):
+
+    W(s, a) += g,  N(s, a) += 1,  G(s) = r(s, a) + gamma_a * g,  W(s) += G(s),  N(s) += 1,
+
+  and g <- G(s) for the parent's edge. All P paths walk up together; their updates are sums, so
+  paths that share edges need no ordering. A simulation with `apply` false is dropped. Only the
+  four updated arrays are carried by the loop (under vmap every carried array is re-selected on
+  each iteration, and the states buffer can be large).
+  """
+
+  def cond(carry):
+    return jnp.any(carry[4]) & (carry[5] < tree.num_nodes)  # a path has at most N edges
+
+  def body(carry):
+    (edge_visits, edge_sums, node_visits, node_sums), node, action, value, live, depth = carry
+    ret = tree.children_rewards[node, action] + tree.children_discounts[node, action] * value
+    stats = (
+        edge_visits.at[node, action].add(live.astype(jnp.int32)),
+        edge_sums.at[node, action].add(jnp.where(live, value, 0.0)),
+        node_visits.at[node].add(live.astype(jnp.int32)),
+        node_sums.at[node].add(jnp.where(live, ret, 0.0)),
+    )
+    parent = tree.parents[node]
+    live = live & (parent != Tree.NO_PARENT)
+    return stats, jnp.maximum(parent, 0), tree.action_from_parent[node], ret, live, depth + 1
+
+  stats = (tree.children_visits, tree.children_value_sums, tree.node_visits, tree.node_value_sums)
+  init = (stats, node, action, leaf_value, apply, jnp.int32(0))
+  stats = jax.lax.while_loop(cond, body, init)[0]
+  return tree.replace(
+      children_visits=stats[0],
+      children_value_sums=stats[1],
+      node_visits=stats[2],
+      node_value_sums=stats[3],
+  )
+
+
+# ------------------------------------------------------------------------------------------------
+# Batched writes (leading B axis), used once per round of the search.
+
+
+def add_nodes(tree: Tree, first, parent, action, raw_value, expansion: Expansion, create) -> Tree:
+  """Fills the empty slots first..first+P-1 with the children of edges (parent, action).
+
+  Args: parent, action, raw_value (v(s) of the new node), create: [B, P]; expansion [B, P, K, ...].
+  Slot first + p receives simulation p's node if create[:, p]; the others stay empty (the root is
+  added with parent NO_PARENT). The creating
+  simulation is the node's first visit: node_visits = 1, node_value_sums = v(s); the backup then
+  adds the visit to the path. The new rows are one contiguous block (a dynamic_update_slice); the
+  edges are linked by one scatter that drops the simulations which create nothing.
+  """
+  num_nodes = tree.num_nodes
+
+  def put(x, v, fill):
+    mask = create.reshape(create.shape + (1,) * (v.ndim - create.ndim))
+    v = jnp.where(mask, v, fill).astype(x.dtype)
+    return jax.lax.dynamic_update_slice_in_dim(x, v, first, axis=1)
+
+  rows = jnp.arange(parent.shape[0])[:, None]
+  index = first + jnp.arange(parent.shape[1], dtype=jnp.int32)[None]
+  target = jnp.where(create & (parent != Tree.NO_PARENT), parent, num_nodes)  # else: dropped
+  return tree.replace(
+      node_visits=put(tree.node_visits, jnp.ones_like(parent), 0),
+      node_raw_values=put(tree.node_raw_values, raw_value, 0.0),
+      node_value_sums=put(tree.node_value_sums, raw_value, 0.0),
+      parents=put(tree.parents, parent, Tree.NO_PARENT),
+      action_from_parent=put(tree.action_from_parent, action, 0),
+      children_index=tree.children_index.at[rows, target, action].set(
+          jnp.broadcast_to(index, parent.shape), mode="drop"
+      ),
+      children_actions=put(tree.children_actions, expansion.actions, 0.0),
+      children_priors=put(tree.children_priors, expansion.priors, 0.0),
+      children_rewards=put(tree.children_rewards, expansion.rewards, 0.0),
+      children_discounts=put(tree.children_discounts, expansion.discounts, 0.0),
+      children_values=put(tree.children_values, expansion.values, 0.0),
+      children_done=put(tree.children_done, expansion.done, False),
+  )
+
+
+def set_edges(tree: Tree, node, action, reward, discount, value, done, apply) -> Tree:
+  """Writes what stepping edges (node, action) revealed (expand="lazy"); all args [B, P].
+
+  The edges of one round are distinct wherever `apply` holds; the others are dropped.
+  """
+  rows = jnp.arange(node.shape[0])[:, None]
+  index = (rows, jnp.where(apply, node, tree.num_nodes), action)
 
   def put(x, v):
-    return x.at[node, action].set(jnp.where(apply, v, x[node, action]))
+    return x.at[index].set(v.astype(x.dtype), mode="drop")
 
   return tree.replace(
       children_rewards=put(tree.children_rewards, reward),
@@ -209,76 +303,6 @@ def set_edge(tree: Tree, node, action, reward, discount, value, done, apply) -> 
       children_values=put(tree.children_values, value),
       children_done=put(tree.children_done, done),
   )
-
-
-def add_node(tree: Tree, index, parent, action, raw_value, expansion: Expansion, create) -> Tree:
-  """Fills empty slot `index` with the child of edge (parent, action), if `create`.
-
-  The creating simulation is the node's first visit: node_visits = 1, node_value_sums = v(s).
-  `expansion` holds the node's K edges ([K, ...]); the backup then adds the visit to the path.
-  The root is added with parent NO_PARENT.
-  """
-
-  def put(x, v):
-    return x.at[index].set(jnp.where(create, v, x[index]))
-
-  edge = (jnp.maximum(parent, 0), action)
-  linked = create & (parent != Tree.NO_PARENT)
-  link = tree.children_index.at[edge].set(jnp.where(linked, index, tree.children_index[edge]))
-  return tree.replace(
-      node_visits=put(tree.node_visits, 1),
-      node_raw_values=put(tree.node_raw_values, raw_value),
-      node_value_sums=put(tree.node_value_sums, raw_value),
-      parents=put(tree.parents, parent),
-      action_from_parent=put(tree.action_from_parent, action),
-      children_index=link,
-      children_actions=put(tree.children_actions, expansion.actions),
-      children_priors=put(tree.children_priors, expansion.priors),
-      children_rewards=put(tree.children_rewards, expansion.rewards),
-      children_discounts=put(tree.children_discounts, expansion.discounts),
-      children_values=put(tree.children_values, expansion.values),
-      children_done=put(tree.children_done, expansion.done),
-  )
-
-
-def backup(tree: Tree, node, action, leaf_value, apply) -> Tree:
-  """Backs one simulation up from its leaf edge (node, action) to the root, if `apply`.
-
-  The leaf edge receives the value of its child, W += v(s'); every node on the path then receives
-  its return G and passes G_parent = r + gamma_k * G up the edge it was reached by (Eq. 2):
-
-    G_leaf_node = r(s, a) + gamma_a * v(s'),   W(parent, a_node) += G_node,   N += 1 on the way.
-  """
-  weight = apply.astype(jnp.int32)
-
-  def add(x, index, v):
-    return x.at[index].add(jnp.where(apply, v, jnp.zeros_like(v)))
-
-  tree = tree.replace(
-      children_visits=tree.children_visits.at[node, action].add(weight),
-      children_value_sums=add(tree.children_value_sums, (node, action), leaf_value),
-  )
-  value = tree.children_rewards[node, action] + tree.children_discounts[node, action] * leaf_value
-
-  def cond(carry):
-    return carry[1] != Tree.NO_PARENT
-
-  def body(carry):
-    tree, node, value = carry
-    parent = tree.parents[node]
-    edge = (jnp.maximum(parent, 0), tree.action_from_parent[node])
-    has_parent = parent != Tree.NO_PARENT
-    tree = tree.replace(
-        node_visits=tree.node_visits.at[node].add(weight),
-        node_value_sums=add(tree.node_value_sums, node, value),
-        children_visits=tree.children_visits.at[edge].add(weight * has_parent),
-        children_value_sums=add(tree.children_value_sums, edge, jnp.where(has_parent, value, 0.0)),
-    )
-    value = tree.children_rewards[edge] + tree.children_discounts[edge] * value
-    return tree, parent, value
-
-  tree, _, _ = jax.lax.while_loop(cond, body, (tree, node, value))
-  return tree
 
 
 def root_statistics(tree: Tree) -> tuple[jax.Array, jax.Array]:

@@ -1,0 +1,282 @@
+"""Benchmark of the tree search: decision latency, env steps/s inside the search against raw
+vmapped env.step throughput at the same batch, and tree memory per env.
+
+    python benchmarks/bench_search.py --env ant --batch 1,64,256,1024 --out search_ant.json
+    python benchmarks/bench_search.py --env point --batch 1,8              # CPU, a few seconds
+    python benchmarks/bench_search.py --env point --quality --parallel 1,2,4,8,16,32
+
+Run with JAX_DEFAULT_MATMUL_PRECISION=highest, as training does, so the networks' matmuls cost what
+they cost there (TF32 on an H100 would be faster and less accurate).
+
+For each batch size B (and each P of --parallel) the same run measures:
+  * latency: one jitted decision for B envs (compiled once, then --repeats calls, each waited on
+    with block_until_ready; the median is reported);
+  * search steps/s: env steps taken inside one decision / latency. expand="all" steps B*K states
+    per round plus B*K for the root (B*K*(S+1)); state_storage="nodes" adds B*P per round;
+    expand="lazy" steps B*P per round;
+  * raw steps/s: a lax.scan of --raw-steps calls of jax.vmap(env.step) on the batch of one env
+    call inside the search (B*P*K, or B*P for lazy), and the ratio of the two;
+  * tree bytes per env: bytes of the Tree pytree (all its arrays, states included) / B.
+
+--quality (point env only) plays episodes with the search as the actor for each P and reports the
+return and the fraction of root visits on the best child, against the policy mean and the optimum
+(see docs/search.md for the numbers).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+
+from tpo_jax import envs, networks, normalizer
+from tpo_jax import search as search_lib
+from tpo_jax.search import SearchConfig
+
+
+def _ints(text: str) -> list[int]:
+  return [int(x) for x in text.split(",") if x]
+
+
+def _tree_bytes(tree) -> int:
+  return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree))
+
+
+def _env_steps(config: SearchConfig, batch_size: int) -> int:
+  """Env steps taken by one decision for `batch_size` envs."""
+  s, k = config.num_simulations, config.num_actions
+  if config.lazy:
+    return batch_size * s
+  steps = batch_size * k * (s + 1)
+  if config.state_storage == "nodes":
+    steps += batch_size * s
+  return steps
+
+
+def _time(fn, *args, repeats: int) -> tuple[float, float]:
+  """(compile + first call seconds, median seconds of `repeats` later calls)."""
+  start = time.perf_counter()
+  jax.block_until_ready(fn(*args))
+  first = time.perf_counter() - start
+  times = []
+  for _ in range(repeats):
+    start = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    times.append(time.perf_counter() - start)
+  return first, statistics.median(times)
+
+
+def _raw_throughput(env, batch: int, num_steps: int, repeats: int) -> float:
+  """Env steps/s of a lax.scan of `num_steps` jax.vmap(env.step) on `batch` envs."""
+  keys = jax.random.split(jax.random.PRNGKey(1), batch)
+  states = jax.jit(jax.vmap(env.reset))(keys)
+  shape = (num_steps, batch, env.action_size)
+  actions = jax.random.uniform(jax.random.PRNGKey(2), shape, minval=-1.0)
+
+  @jax.jit
+  def rollout(states, actions):
+    def body(s, a):
+      s = jax.vmap(env.step)(s, a)
+      return s, s.reward
+
+    return jax.lax.scan(body, states, actions)[1]
+
+  _, seconds = _time(rollout, states, actions, repeats=repeats)
+  return batch * num_steps / seconds
+
+
+def memory(env, config: SearchConfig) -> dict:
+  """Tree bytes per env from shapes alone (jax.eval_shape: nothing is compiled or run)."""
+  net = networks.make_networks(env.observation_size, env.action_size)
+  params = jax.eval_shape(net.init, jax.random.PRNGKey(0))
+  stats = normalizer.init(env.observation_size)
+  batch_size = 8
+  roots = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(3), batch_size))
+  search_fn = search_lib.make_search_fn(env, net, config)
+  tree = jax.eval_shape(search_fn, params, stats, roots, jax.random.PRNGKey(0)).tree
+  return {
+      "env": env.name,
+      "expand": config.expand,
+      "storage": config.state_storage,
+      "state_bytes": _tree_bytes(jax.eval_shape(env.reset, jax.random.PRNGKey(0))),
+      "tree_bytes_per_env": _tree_bytes(tree) / batch_size,
+      "states_bytes_per_env": _tree_bytes(tree.states) / batch_size,
+  }
+
+
+def bench(env, config: SearchConfig, batch_size: int, args) -> dict:
+  net = networks.make_networks(env.observation_size, env.action_size)
+  params = net.init(jax.random.PRNGKey(0))
+  stats = normalizer.init(env.observation_size)
+  roots = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), batch_size))
+  search_fn = search_lib.make_search_fn(env, net, config)
+
+  @jax.jit
+  def decide(params, stats, roots, key):
+    out = search_fn(params, stats, roots, key)
+    return out.action, out.mean, out.std, out.visits  # what a rollout keeps; the tree is dropped
+
+  tree = jax.eval_shape(search_fn, params, stats, roots, jax.random.PRNGKey(0)).tree
+  state_bytes = _tree_bytes(jax.eval_shape(env.reset, jax.random.PRNGKey(0)))
+  first, latency = _time(decide, params, stats, roots, jax.random.PRNGKey(4), repeats=args.repeats)
+  steps = _env_steps(config, batch_size)
+  p, k = config.parallel_simulations, config.num_actions
+  raw_batch = batch_size * p * (1 if config.lazy else k)
+  raw = _raw_throughput(env, raw_batch, args.raw_steps, args.repeats)
+  return {
+      "env": env.name,
+      "device": str(jax.devices()[0].device_kind),
+      "batch": batch_size,
+      "simulations": config.num_simulations,
+      "actions": k,
+      "parallel": p,
+      "expand": config.expand,
+      "storage": config.state_storage,
+      "compile_s": first,
+      "latency_ms": latency * 1e3,
+      "search_steps_per_s": steps / latency,
+      "raw_batch": raw_batch,
+      "raw_steps_per_s": raw,
+      "ratio": steps / latency / raw,
+      "tree_bytes_per_env": _tree_bytes(tree) / batch_size,
+      "state_bytes": state_bytes,
+  }
+
+
+# ------------------------------------------------------------------------------------------------
+# Search quality against P on the point env.
+
+
+def _optimal_value(env, obs, gamma=0.99, horizon=16):
+  """V*(p) without time limit: each coordinate moves dt toward 0 per step (PointEnv)."""
+  steps = jnp.arange(1, horizon + 1)
+  gap = jnp.maximum(jnp.abs(obs)[..., None] - steps * env.dt, 0.0)
+  return jnp.mean(-jnp.sum(gamma ** (steps - 1) * jnp.square(gap), axis=-1), axis=-1)
+
+
+def quality(env, config: SearchConfig, batch_size: int, seed: int) -> dict:
+  """Return of the search as actor over one episode of each of `batch_size` envs.
+
+  The policy is a poor fixed one (mean -0.5 p where the optimum is clip(-4 p, -1, 1), std 0.6)
+  and the value is the exact V*, so the numbers isolate the search.
+  """
+
+  def policy_fn(obs):
+    return -0.5 * obs, jnp.full_like(obs, 0.6)
+
+  def value_fn(obs):
+    return _optimal_value(env, obs)
+
+  def q_star(obs, actions):
+    position = obs + env.dt * jnp.clip(actions, -1.0, 1.0)
+    return -jnp.mean(jnp.square(position), -1) + config.discount * value_fn(position)
+
+  @jax.jit
+  def episode(key):
+    key_reset, key_search = jax.random.split(key)
+    roots = jax.vmap(env.reset)(jax.random.split(key_reset, batch_size))
+
+    def step(carry, key):
+      state, mean_state, best_state = carry
+      out = search_lib.search(policy_fn, value_fn, env.step, state, key, config)
+      best_child = jnp.argmax(q_star(state.obs[:, None], out.children_actions), -1)
+      fraction = out.visits[jnp.arange(batch_size), best_child] / config.num_simulations
+      state = jax.vmap(env.step)(state, out.action)
+      mean_state = jax.vmap(env.step)(mean_state, policy_fn(mean_state.obs)[0])
+      best_state = jax.vmap(env.step)(best_state, env.best_action(best_state.obs))
+      rewards = (state.reward, mean_state.reward, best_state.reward)
+      return (state, mean_state, best_state), (rewards, fraction)
+
+    keys = jax.random.split(key_search, env.episode_length)
+    _, (rewards, fraction) = jax.lax.scan(step, (roots, roots, roots), keys)
+    return [jnp.mean(jnp.sum(r, axis=0)) for r in rewards], jnp.mean(fraction)
+
+  (search_return, mean_return, best_return), fraction = episode(jax.random.PRNGKey(seed))
+  return {
+      "parallel": config.parallel_simulations,
+      "virtual_loss": config.virtual_loss,
+      "search_return": float(search_return),
+      "policy_mean_return": float(mean_return),
+      "optimal_return": float(best_return),
+      "best_child_visit_fraction": float(fraction),
+  }
+
+
+# ------------------------------------------------------------------------------------------------
+# Shell.
+
+
+def _table(rows: list[dict], keys: list[str]) -> str:
+  def fmt(v):
+    if isinstance(v, float):
+      return f"{v:.4g}"
+    return str(v)
+
+  lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+  lines += ["| " + " | ".join(fmt(row[k]) for k in keys) + " |" for row in rows]
+  return "\n".join(lines)
+
+
+def main(argv=None):
+  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  parser.add_argument("--env", default="point", help=f"one of {', '.join(envs.ALL_ENVS)}")
+  parser.add_argument("--batch", type=_ints, default=[1, 64, 256, 1024])
+  parser.add_argument("--sims", type=int, default=32)
+  parser.add_argument("--actions", type=int, default=32)
+  parser.add_argument("--parallel", type=_ints, default=[1])
+  parser.add_argument("--expand", choices=["all", "lazy"], default="all")
+  parser.add_argument("--storage", choices=["edges", "nodes"], default="edges")
+  parser.add_argument("--c-puct", type=float, default=SearchConfig.c_puct)
+  parser.add_argument("--virtual-loss", type=float, default=SearchConfig.virtual_loss)
+  parser.add_argument("--repeats", type=int, default=5)
+  parser.add_argument("--raw-steps", type=int, default=20)
+  parser.add_argument("--quality", action="store_true", help="search quality against P (point)")
+  parser.add_argument("--memory", action="store_true", help="tree bytes per env only (no run)")
+  parser.add_argument("--seed", type=int, default=0)
+  parser.add_argument("--out", default=None, help="write the rows as JSON here")
+  args = parser.parse_args(argv)
+
+  env = envs.load(args.env)
+  base = SearchConfig(
+      num_simulations=args.sims,
+      num_actions=args.actions,
+      expand=args.expand,
+      state_storage=args.storage,
+      c_puct=args.c_puct,
+      virtual_loss=args.virtual_loss,
+      temperature_mode="greedy",
+  )
+  rows = []
+  if args.quality:
+    if args.env != "point":
+      parser.error("--quality needs --env point (its optimum is known)")
+    for p in args.parallel:
+      config = dataclasses.replace(base, parallel_simulations=p)
+      rows.append(quality(env, config, max(args.batch), args.seed))
+    keys = list(rows[0])
+  elif args.memory:
+    for expand, storage in (("all", "edges"), ("all", "nodes"), ("lazy", "nodes")):
+      rows.append(memory(env, dataclasses.replace(base, expand=expand, state_storage=storage)))
+    keys = list(rows[0])
+  else:
+    for b in args.batch:
+      for p in args.parallel:
+        rows.append(bench(env, dataclasses.replace(base, parallel_simulations=p), b, args))
+    keys = [
+        "env", "batch", "parallel", "expand", "storage", "latency_ms", "search_steps_per_s",
+        "raw_batch", "raw_steps_per_s", "ratio", "tree_bytes_per_env", "compile_s",
+    ]
+  print(f"device: {jax.devices()[0].device_kind}; S={args.sims} K={args.actions} env={args.env}")
+  print(_table(rows, keys))
+  if args.out:
+    with open(args.out, "w") as f:
+      json.dump({"args": vars(args), "rows": rows}, f, indent=2)
+
+
+if __name__ == "__main__":
+  main()
