@@ -180,7 +180,8 @@ def restore_raw(path: str) -> tuple[dict, dict]:
     state = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore())).state
     manager.close()
   except Exception as e:
-    raise CheckpointError(f"checkpoint {directory}/{step} is corrupt ({type(e).__name__})") from None
+    raise CheckpointError(
+        f"checkpoint {directory}/{step} is corrupt ({type(e).__name__})") from None
   return state, meta
 
 

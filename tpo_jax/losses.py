@@ -83,7 +83,8 @@ def ppo_loss(
   adv = batch.advantage
   if normalize_advantages:
     adv = (adv - jnp.mean(adv)) / (jnp.std(adv) + 1e-8)
-  surrogate = jnp.mean(jnp.maximum(-ratio * adv, -jnp.clip(ratio, 1 - clip_eps, 1 + clip_eps) * adv))
+  clipped_ratio = jnp.clip(ratio, 1 - clip_eps, 1 + clip_eps)
+  surrogate = jnp.mean(jnp.maximum(-ratio * adv, -clipped_ratio * adv))
   values = networks.value(params, batch.obs)
   value_loss = jnp.mean(clipped_value_error(values, batch.value, batch.target, clip_eps))
   loss = surrogate + value_coef * value_loss

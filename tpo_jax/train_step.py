@@ -30,9 +30,8 @@ from flax import struct
 
 from tpo_jax import config as config_lib
 from tpo_jax import envs as envs_lib
-from tpo_jax import losses
+from tpo_jax import losses, normalizer
 from tpo_jax import networks as networks_lib
-from tpo_jax import normalizer
 from tpo_jax import rollout as rollout_lib
 
 
