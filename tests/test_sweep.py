@@ -142,7 +142,8 @@ def test_shipped_specs_plan(tmp_path, capsys, path):
   assert sweep.main(["run", path, "--dry-run", "--out", str(out)]) == 0
   lines = capsys.readouterr().out.splitlines()
   spec = sweep.load_spec(path)
-  runs = len(spec.envs) * len(spec.seeds) * int(np.prod([len(v) for v in spec.axes.values()]))
+  seed_runs = 1 if spec.vmap_seeds else len(spec.seeds)  # vmapped seeds are one run
+  runs = len(spec.envs) * seed_runs * int(np.prod([len(v) for v in spec.axes.values()]))
   assert len(lines) == runs + 2 and lines[-1].startswith(f"total: {runs} runs")
   assert not out.exists()
   assert sweep.main(["run", path, "--dry-run", "--small", "--out", str(out)]) == 0
