@@ -177,7 +177,8 @@ def test_cost_estimate_by_hand():
 def test_cli_overrides_and_small():
   spec = sweep.load_spec(os.path.join(EXPERIMENTS, "fig4_num_actions.json"))
   spec = sweep.apply_cli(spec, envs="point", seeds="0-2",
-                         sets=["num_actions=8", "learning_rate=1e-3"], small=True)
+                         sets=["num_actions=8", "learning_rate=1e-3", "vmap_seeds=false"],
+                         small=True)
   runs = sweep.plan(spec, "unused")
   assert [(r.env, r.seeds, r.point) for r in runs] == [
       ("point", (s,), (("num_actions", 8),)) for s in range(3)]
