@@ -14,7 +14,7 @@ PORT    ?= 6006
 SPEC    ?= experiments/table3.json
 RESULTS ?= $(wildcard experiments/results/*)
 
-.PHONY: train test lint eval sweep report tensorboard bench-ppo bench-search clean
+.PHONY: train test lint eval sweep report tensorboard bench-ppo bench-search bench-scale clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -54,6 +54,9 @@ bench-ppo: $(STAMP)
 
 bench-search: $(STAMP)
 	$(BIN)/python benchmarks/bench_search.py --env $(ENV) $(ARGS)
+
+bench-scale: $(STAMP)
+	$(BIN)/python benchmarks/bench_scale.py --env $(ENV) $(ARGS)
 
 clean:
 	rm -rf $(VENV) .cache .pytest_cache

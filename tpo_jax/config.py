@@ -63,6 +63,8 @@ class Config:
   state_storage: str = "edges"
   parallel_simulations: int = 1
   virtual_loss: float = 1.0
+  # Devices (tpo_jax/parallel.py): the env batch is split over this many; 0 means all of them.
+  num_devices: int = 0
   # Host loop.
   num_evals: int = 2  # deterministic evaluations, evenly spaced, the last at the end (0: none)
   num_eval_envs: int = 16
@@ -241,6 +243,9 @@ def validate(c: Config) -> None:
        f"dirichlet_weight must be in [0, 1], got {c.dirichlet_weight}")
   need(c.replay_iterations >= 0, f"replay_iterations must be >= 0, got {c.replay_iterations}")
   need(c.num_evals >= 0, f"num_evals must be >= 0, got {c.num_evals}")
+  need(c.num_devices >= 0, f"num_devices must be >= 0 (0: all devices), got {c.num_devices}")
+  need(c.num_devices == 0 or c.num_envs % c.num_devices == 0,
+       f"num_envs {c.num_envs} must be divisible by num_devices {c.num_devices}")
   need(len(c.hidden_sizes) >= 1 and all(h > 0 for h in c.hidden_sizes),
        f"hidden_sizes must be positive widths, got {c.hidden_sizes}")
   for name, choices in _CHOICES.items():

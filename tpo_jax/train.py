@@ -54,6 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--restore", default=None, help="start from this checkpoint (e.g. a PPO one)")
   p.add_argument("--config", default=None, help="JSON file of config overrides")
   p.add_argument("--no-progress", action="store_true")
+  p.add_argument("--distributed", action="store_true",
+                 help="multi-host: join the other processes first (docs/multi_gpu.md)")
   for field in dataclasses.fields(config_lib.Config):
     if field.name in ("env", "preset"):
       continue
@@ -141,11 +143,12 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restor
   import jax.numpy as jnp
   import numpy as np
 
-  from tpo_jax import envs, logger
+  from tpo_jax import envs, logger, parallel
   from tpo_jax import rollout as rollout_lib
   from tpo_jax import train_step as train_step_lib
 
   env = envs.load(config.env, config.episode_length)
+  mesh = parallel.make_mesh(parallel.resolve_num_devices(config))  # checks B % D before compiling
   expected = _expected_meta(config, env)
   ckpt_dir = os.path.join(run_dir, "checkpoints")
   source = None
@@ -168,11 +171,17 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restor
     init_fn, step_fn = jax.vmap(init_fn), jax.vmap(step_fn, in_axes=(0, None))
   else:
     keys = keys[0]
-  init_fn, step_fn = jax.jit(init_fn), jax.jit(step_fn, donate_argnums=0)
+  # ---- data parallelism (parallel.py): the env batch split over the mesh, the rest replicated;
+  # the same program on 1 device or D.
+  init_fn, step_fn, shardings = parallel.jit_train_step(init_fn, step_fn, keys, mesh)
+  print(parallel.describe(mesh, config.num_envs))
 
   state = init_fn(keys)
   if source:
+    # orbax reads each array straight onto this mesh's sharding (the target's), whatever the
+    # device count of the run that saved it; device_put also places the zero-size leaves.
     state, _ = checkpoint_lib.restore(source, state, expected)
+    state = jax.device_put(state, shardings)
   checkpointer = checkpoint_lib.Checkpointer(ckpt_dir, config.max_to_keep, keep_steps)
   start = int(np.max(jax.device_get(state.iteration)))
   # Rows logged after the checkpoint we continue from are dropped: they will be logged again.
@@ -295,6 +304,10 @@ def run_pair(config, run_dir, progress=True) -> dict:
 def main(argv: list[str] | None = None) -> int:
   try:
     args, config = parse(sys.argv[1:] if argv is None else argv)
+    if args.distributed or os.environ.get("JAX_COORDINATOR_ADDRESS"):
+      from tpo_jax import parallel
+
+      parallel.initialize_distributed()  # before anything else touches jax
     run_dir = prepare_run_dir(config, args.name, args.resume)
     if args.restore:  # fail before compiling on a bad checkpoint
       checkpoint_lib.read_meta(args.restore)
