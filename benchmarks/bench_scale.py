@@ -171,9 +171,9 @@ def main(argv: list[str] | None = None) -> int:
     return 2
   skipped = [d for d in wanted if d not in counts]
   device = jax.devices()[0]
+  note = f" (skipped {skipped}: not enough devices)" if skipped else ""
   print(f"device {device.device_kind} ({device.platform}) x {available}, jax {jax.__version__}; "
-        f"measuring D = {counts}" + (f" (skipped {skipped}: not enough devices)" if skipped else ""),
-        file=sys.stderr)
+        f"measuring D = {counts}{note}", file=sys.stderr)
 
   rows = []
   for env_name in _names(args.env):
