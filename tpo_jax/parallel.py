@@ -17,9 +17,11 @@ The train step itself is unchanged: `jax.jit` with these shardings as in/out sha
 partition the rollout and the tree search (both vmapped over envs, so each device plays and
 searches its own B/D envs, trees included). Where the program mixes envs (normaliser statistics,
 episode returns, the shuffled minibatches of the SGD) XLA inserts the collectives: sums become
-all-reduces, the shuffled minibatch gather becomes an all-gather of the iteration's samples. The
-result is the same program as on one device, up to float summation order, so a D-device run of a
-global batch B equals a 1-device run of the same B (tests/test_parallel.py).
+all-reduces, the shuffled minibatch gather becomes an all-gather of the iteration's samples (after
+which every device runs the whole SGD: docs/multi_gpu.md lists this and the other costs read from
+the compiled program). The result is the same program as on one device, up to float summation
+order, so a D-device run of a global batch B equals a 1-device run of the same B
+(tests/test_parallel.py).
 
 Multi-host: `initialize_distributed()` (before anything else touches jax) joins the processes, and
 the mesh then spans every process's devices; see docs/multi_gpu.md.
