@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One device call's worth of GPU measurements; every log and JSON lands in $OUT.
-#   bash benchmarks/gpu_session.sh ENV PART...    parts: ppo search train
+#   bash benchmarks/gpu_session.sh ENV PART...    parts: latency ppo search train
 # Expects the wheels from ../shared/tools/device-wheels.sh in .whl/ (MuJoCo/MJX/brax).
 set -u
 env_name=${1:-ant}; shift
@@ -13,6 +13,19 @@ python -c "import jax; print('jax', jax.__version__, jax.devices())" | tee -a $O
 for part in "$@"; do
   echo "=== $part $env_name $(date -u +%H:%M:%S)"
   case $part in
+    latency)  # one process per XLA flag set: the flags are read when jax initialises
+      cb="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+      for spec in "default|" "no_cmdbuf|--xla_gpu_enable_command_buffer=" \
+                  "cmdbuf_all|$cb --xla_gpu_graph_min_graph_size=1"; do
+        XLA_FLAGS="${spec#*|}" timeout 150 python benchmarks/bench_latency.py --env $env_name \
+          --batch ${LAT_BATCHES:-128,1024,4096} --label "${spec%%|*}" \
+          --out $OUT/latency_$env_name.jsonl 2>&1 | grep -v -i warn | tail -4
+      done
+      if [ -n "${SOLVER:-}" ]; then  # e.g. SOLVER="1 4": MJX iterations, ls_iterations
+        read -r it ls <<< "$SOLVER"; timeout 150 python benchmarks/bench_latency.py --env $env_name \
+          --batch ${LAT_BATCHES:-128,1024,4096} --iterations $it --ls_iterations $ls \
+          --label "solver_${it}_$ls" --out $OUT/latency_$env_name.jsonl 2>&1 | grep -v -i warn | tail -4
+      fi ;;
     ppo) timeout 240 python benchmarks/bench_ppo.py --env $env_name --num_envs 2048 \
            --unroll_length 16 --minibatch_size 2048 --num_epochs 4 --iterations 20 \
            --out $OUT/bench_ppo_$env_name.json 2>&1 | grep -v -i warn | tail -15 ;;
