@@ -57,3 +57,13 @@ def test_main_exits_nonzero_with_one_line(capsys):
   assert train_cli.main(["--env", "nope"]) == 2
   err = capsys.readouterr().err.strip()
   assert err.startswith("error: unknown env 'nope'") and "\n" not in err
+
+
+@pytest.mark.parametrize("iterations, ratio, ppo_iterations", [
+    (7, 0.5, 3), (15, 0.1, 1), (1953, 0.5, 976), (1955, 0.5, 977), (10, 0.3, 3), (10, 0.7, 7),
+    (10, 1.0, 10), (10, 0.0, 0),
+])
+def test_switch_is_algorithm_1s_floor(iterations, ratio, ppo_iterations):
+  """Algorithm 1 plays PPO for the 1-based iterations i <= rho*N: floor(rho*N) of them."""
+  c = config.make("point", overrides={"total_steps": iterations * 2048, "switch_ratio": ratio})
+  assert c.num_iterations == iterations and c.switch_iteration == ppo_iterations

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from typing import Any
 
 from tpo_jax import envs
@@ -83,8 +84,12 @@ class Config:
 
   @property
   def switch_iteration(self) -> int:
-    """Iterations with index < this (0-based) are PPO: Algorithm 1's `iteration <= ρ·N`."""
-    return int(round(self.switch_ratio * self.num_iterations))
+    """Iterations with index < this (0-based) are PPO: Algorithm 1's `iteration <= ρ·N`.
+
+    That is floor(ρ·N) PPO iterations (1-based i <= ρ·N); the epsilon keeps products that are
+    whole in exact arithmetic (0.3 * 10 = 2.9999999999999996) from losing one.
+    """
+    return int(math.floor(self.switch_ratio * self.num_iterations + 1e-9))
 
   @property
   def num_minibatches(self) -> int:
