@@ -61,3 +61,35 @@ def test_mjx_env_resets_and_steps_under_jit(name):
   low, high = envs.PAPER_SIZES[name][1], envs.PAPER_SIZES[name][2]
   assert env.action_size == low
   np.testing.assert_allclose(env.ctrl_high, high, rtol=1e-6)
+
+
+def test_pendulum_matches_the_gym_task():
+  """Pendulum-v1: torque ±2 from the [-1, 1] box, 200-step time limit, no termination, and the
+  reward -(θ² + 0.1 θ̇² + 0.001 u²) of the state before the step."""
+  env = envs.load("pendulum")
+  assert (env.observation_size, env.action_size, env.episode_length) == (3, 1, 200)
+  np.testing.assert_allclose(env.scale_action(jnp.array([0.5])), [1.0])
+  s = env.reset(jax.random.PRNGKey(0))
+  theta = float(jnp.arctan2(s.obs[1], s.obs[0]))
+  expected = -(theta**2 + 0.1 * float(s.obs[2]) ** 2 + 0.001 * 2.0**2)
+  s1 = env.step(s, jnp.array([1.0]))
+  np.testing.assert_allclose(float(s1.reward), expected, rtol=1e-5)
+  step = jax.jit(env.step)
+  for _ in range(199):
+    s1 = step(s1, jnp.array([0.3]))
+  assert (float(s1.terminated), float(s1.truncated), int(s1.time)) == (0.0, 1.0, 200)
+
+
+def test_mountaincar_reaching_the_goal_terminates():
+  """MountainCarContinuous-v0: +100 and termination at the flag; the time limit (999) truncates."""
+  env = envs.load("mountaincar")
+  assert (env.observation_size, env.action_size, env.episode_length) == (2, 1, 999)
+  step = jax.jit(env.step)
+  s = env.reset(jax.random.PRNGKey(0))
+  # Bang-bang in the direction of the velocity pumps energy in and reaches the goal.
+  for _ in range(300):
+    s = step(s, jnp.where(s.obs[1:] >= 0, 1.0, -1.0))
+    if float(s.done):
+      break
+  assert float(s.terminated) == 1.0 and float(s.truncated) == 0.0
+  assert float(s.reward) > 99.0 and float(s.obs[0]) >= 0.45

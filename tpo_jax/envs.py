@@ -123,6 +123,43 @@ class PointEnv(Env):
 
 
 # ------------------------------------------------------------------------------------------------
+# gymnax's classic continuous-control tasks: the CPU-sized proving ground (docs/fidelity.md).
+
+
+class GymnaxEnv(Env):
+  """A gymnax task behind the `Env` interface, stepped with `step_env` (no auto-reset).
+
+  gymnax's `done` mixes the time limit into termination; here termination is the task's own
+  `is_terminated` (MountainCar's goal; Pendulum has none) and the time limit is ours
+  (`episode_length`, gymnax's `max_steps_in_episode` by default), raised as `truncated`.
+  Actions in [-1, 1] are mapped onto the task's bounds (Pendulum's torque is ±2).
+  """
+
+  def __init__(self, name: str, gymnax_id: str, episode_length: int | None = None):
+    import gymnax  # imported on first use: it pulls in gymnasium, matplotlib and seaborn
+
+    self.name = name
+    self._env, self._params = gymnax.make(gymnax_id)
+    space = self._env.action_space(self._params)
+    self.observation_size = int(self._env.observation_space(self._params).shape[0])
+    self.action_size = int(space.shape[0]) if space.shape else 1
+    self.episode_length = episode_length or int(self._params.max_steps_in_episode)
+    low = jnp.broadcast_to(jnp.asarray(space.low, jnp.float32), (self.action_size,))
+    high = jnp.broadcast_to(jnp.asarray(space.high, jnp.float32), (self.action_size,))
+    super().__init__(low, high)
+
+  def _reset(self, key):
+    obs, core = self._env.reset_env(key, self._params)
+    return core, obs.astype(jnp.float32)
+
+  def _step(self, core, ctrl):
+    # Both tasks are deterministic: step_env ignores its key.
+    obs, core, reward, _, _ = self._env.step_env(jax.random.PRNGKey(0), core, ctrl, self._params)
+    terminated = self._env.is_terminated(core, self._params)
+    return core, obs.astype(jnp.float32), jnp.reshape(reward, ()), jnp.reshape(terminated, ())
+
+
+# ------------------------------------------------------------------------------------------------
 # MJX tasks.
 
 
@@ -221,9 +258,15 @@ _MJX_TASKS: dict[str, Callable[[], Any]] = {
     "walker2d": _brax("walker2d"),
 }
 _TINY_TASKS: dict[str, Callable[..., Env]] = {"point": PointEnv}
+# name -> gymnax id of the proving-ground tasks.
+_GYMNAX_TASKS: dict[str, str] = {
+    "mountaincar": "MountainCarContinuous-v0",
+    "pendulum": "Pendulum-v1",
+}
 
 MJX_ENVS: tuple[str, ...] = tuple(sorted(_MJX_TASKS))
-ALL_ENVS: tuple[str, ...] = MJX_ENVS + tuple(sorted(_TINY_TASKS))
+GYMNAX_ENVS: tuple[str, ...] = tuple(sorted(_GYMNAX_TASKS))
+ALL_ENVS: tuple[str, ...] = MJX_ENVS + GYMNAX_ENVS + tuple(sorted(_TINY_TASKS))
 
 # Table 1 of the paper (Gym v2 sizes), for the README's side-by-side table.
 PAPER_SIZES: dict[str, tuple[int, int, float]] = {
@@ -247,6 +290,8 @@ def _load_cached(name: str, episode_length: int | None) -> Env:
   if name in _TINY_TASKS:
     kwargs = {} if episode_length is None else {"episode_length": episode_length}
     return _TINY_TASKS[name](**kwargs)
+  if name in _GYMNAX_TASKS:
+    return GymnaxEnv(name, _GYMNAX_TASKS[name], episode_length)
   return BraxEnv(name, _MJX_TASKS[name](), episode_length or 1000)
 
 
