@@ -44,12 +44,16 @@ class Config:
   gae_lambda: float = 0.95
   value_coef: float = 0.5  # c1 = c3; only scales the value gradient before the global clip
   normalize_advantages: bool = True
+  normalize_rewards: bool = True  # divide rewards by the running std of the return (VecNormalize)
+  reward_clip: float = 10.0  # |scaled reward| bound when normalize_rewards
   hidden_sizes: tuple[int, ...] = (64, 64)
   init_std: float = 1.0
   # TPO phase (Algorithm 1, Eq. 8).
   switch_ratio: float = 0.5  # ρ: iterations <= ρ·total are PPO
   sigma_coef: float = 1.0  # c2
   log_sigma_loss: bool = False  # Eq. (8) on σ (paper) or on log σ
+  sigma_target: str = "visits"  # σ_TS: visits | smoothed | unbiased | policy (docs/fidelity.md)
+  tpo_learning_rate: float = 3e-4  # Adam's step in the TPO phase (Table 2: 3e-4 and 9e-4)
   replay_iterations: int = 0  # M: past TPO iterations kept beside the current one
   # Tree search (Table 2; see docs/search.md).
   num_simulations: int = 32
@@ -60,6 +64,7 @@ class Config:
   temperature: float = 5.0
   temperature_mode: str = "threshold"
   prior: str = "density"
+  q_transform: str = "none"  # Q in PUCT: none (raw, paper) | minmax (the tree's [0, 1])
   expand: str = "all"
   state_storage: str = "edges"
   parallel_simulations: int = 1
@@ -215,6 +220,8 @@ _CHOICES = {
     "state_storage": ("edges", "nodes"),
     "prior": ("density", "uniform"),
     "expand": ("all", "lazy"),
+    "q_transform": ("none", "minmax"),
+    "sigma_target": ("visits", "smoothed", "unbiased", "policy"),
 }
 
 
@@ -243,6 +250,8 @@ def validate(c: Config) -> None:
   need(0.0 < c.discount <= 1.0, f"discount must be in (0, 1], got {c.discount}")
   need(0.0 <= c.gae_lambda <= 1.0, f"gae_lambda must be in [0, 1], got {c.gae_lambda}")
   need(c.learning_rate > 0, f"learning_rate must be positive, got {c.learning_rate}")
+  need(c.tpo_learning_rate > 0, f"tpo_learning_rate must be positive, got {c.tpo_learning_rate}")
+  need(c.reward_clip > 0, f"reward_clip must be positive, got {c.reward_clip}")
   need(c.dirichlet_alpha > 0, f"dirichlet_alpha must be positive, got {c.dirichlet_alpha}")
   need(0.0 <= c.dirichlet_weight <= 1.0,
        f"dirichlet_weight must be in [0, 1], got {c.dirichlet_weight}")

@@ -150,13 +150,20 @@ class GymnaxEnv(Env):
 
   def _reset(self, key):
     obs, core = self._env.reset_env(key, self._params)
-    return core, obs.astype(jnp.float32)
+    return _strongly_typed(core), obs.astype(jnp.float32)
 
   def _step(self, core, ctrl):
     # Both tasks are deterministic: step_env ignores its key.
     obs, core, reward, _, _ = self._env.step_env(jax.random.PRNGKey(0), core, ctrl, self._params)
     terminated = self._env.is_terminated(core, self._params)
+    core = _strongly_typed(core)
     return core, obs.astype(jnp.float32), jnp.reshape(reward, ()), jnp.reshape(terminated, ())
+
+
+def _strongly_typed(tree):
+  """gymnax builds some state leaves from Python scalars (weakly typed); a state whose types
+  change after one step would make every jitted train step compile twice."""
+  return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x)), tree)
 
 
 # ------------------------------------------------------------------------------------------------

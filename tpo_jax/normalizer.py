@@ -47,3 +47,46 @@ def update(stats: RunningStats, obs: jax.Array) -> RunningStats:
 
 def normalize(stats: RunningStats, obs: jax.Array) -> jax.Array:
   return jnp.clip((obs - stats.mean) / stats.std, -CLIP, CLIP)
+
+
+# ------------------------------------------------------------------------------------------------
+# Reward scaling by the running std of the discounted return (baselines' VecNormalize, SB3's
+# `norm_reward`, brax's `reward_scaling` made adaptive): rewards are divided by that std and
+# clipped, so value targets, advantages and the search's Q are in the same units on every task.
+
+
+@struct.dataclass
+class RewardStats:
+  returns: RunningStats  # statistics of the discounted return of every step, as a [1] vector
+  running_return: jax.Array  # [B] discounted return of each env's episode so far
+
+
+def init_rewards(num_envs: int) -> RewardStats:
+  return RewardStats(init(1), jnp.zeros((num_envs,), jnp.float32))
+
+
+def update_rewards(
+    stats: RewardStats, rewards: jax.Array, done: jax.Array, discount: float
+) -> RewardStats:
+  """Merges a rollout's rewards [T, B] (raw; `done` [T, B] 0/1 ends an episode after the step).
+
+  The discounted return R_t = γ R_{t-1} + r_t runs per env across rollouts and restarts at every
+  episode boundary; each R_t is one sample of the statistics.
+  """
+
+  def one_step(ret, x):
+    r, d = x
+    ret = discount * ret + r
+    return jnp.where(d > 0, 0.0, ret), ret
+
+  running, returns = jax.lax.scan(one_step, stats.running_return, (rewards, done))
+  return RewardStats(update(stats.returns, returns[..., None]), running)
+
+
+def reward_scale(stats: RewardStats) -> jax.Array:
+  """1 / std of the discounted return ([]); 1 before any data."""
+  return 1.0 / stats.returns.std[0]
+
+
+def scale_rewards(stats: RewardStats, rewards: jax.Array, clip: float) -> jax.Array:
+  return jnp.clip(rewards * reward_scale(stats), -clip, clip)

@@ -39,6 +39,7 @@ class Transition:
   terminated: jax.Array  # [T, B] 1 if the step ended the episode by failure
   done: jax.Array  # [T, B] 1 if the step ended the episode (failure or time limit)
   next_obs: jax.Array  # [T, B, O] normalised observation reached, before auto-reset
+  raw_next_obs: jax.Array  # [T, B, O] the same, unnormalised
   value: jax.Array  # [T, B] v(s_t)
   next_value: jax.Array  # [T, B] v(s_{t+1}) of the state reached, before auto-reset
   extras: dict  # actor-specific, each [T, B, ...]
@@ -138,7 +139,8 @@ def rollout(
     reward = jnp.where(ok, stepped.reward, 0.0)
     terminated = jnp.where(ok, stepped.terminated, 1.0)
     done = jnp.maximum(terminated, stepped.truncated)
-    next_obs = normalizer.normalize(obs_stats, jnp.where(ok[:, None], stepped.obs, state.obs))
+    raw_next_obs = jnp.where(ok[:, None], stepped.obs, state.obs)
+    next_obs = normalizer.normalize(obs_stats, raw_next_obs)
     transition = Transition(
         obs=obs,
         raw_obs=state.obs,
@@ -147,6 +149,7 @@ def rollout(
         terminated=terminated,
         done=done,
         next_obs=next_obs,
+        raw_next_obs=raw_next_obs,
         value=value_fn(obs),
         next_value=value_fn(next_obs),
         extras=extras,

@@ -62,6 +62,8 @@ class SearchConfig:
   virtual_loss: float = 1.0  # pending visits per in-flight simulation (P > 1 only)
   temperature: float = 5.0  # tau: a move count for "threshold", a temperature for "softmax"
   temperature_mode: str = "threshold"  # how the played action is chosen from the visits
+  q_transform: str = "none"  # "none": raw Q in PUCT (paper); "minmax": the tree's [0, 1] (MuZero)
+  sigma_target: str = "visits"  # definition of sigma_TS (tree.root_statistics)
 
   def __post_init__(self):
     def check(ok, message):
@@ -86,6 +88,8 @@ class SearchConfig:
         ("expand", _EXPANDS),
         ("state_storage", _STORAGES),
         ("temperature_mode", _TEMPERATURE_MODES),
+        ("q_transform", tree_lib.Q_TRANSFORMS),
+        ("sigma_target", tree_lib.SIGMA_TARGETS),
     ):
       value = getattr(self, name)
       check(value in valid, f"unknown {name} {value!r}; valid: {', '.join(valid)}")
@@ -105,6 +109,10 @@ class SearchConfig:
   @property
   def lazy(self) -> bool:
     return self.expand == "lazy"
+
+  @property
+  def minmax(self) -> bool:
+    return self.q_transform == "minmax"
 
   @property
   def stores_children(self) -> bool:
@@ -206,12 +214,14 @@ def _write_block(buffer, block, start):
 def _select_round(tree: Tree, config: SearchConfig):
   """For one tree: P leaf edges, each selected with the previous ones pending. [P] each."""
   if config.parallel_simulations == 1:
-    node, action, collision, _ = tree_lib.select(tree, config.c_puct, config.lazy)
+    node, action, collision, _ = tree_lib.select(
+        tree, config.c_puct, config.lazy, minmax=config.minmax
+    )
     return node[None], action[None], collision[None]
 
   def body(pending, _):
     node, action, collision, pending = tree_lib.select(
-        tree, config.c_puct, config.lazy, pending, config.virtual_loss
+        tree, config.c_puct, config.lazy, pending, config.virtual_loss, config.minmax
     )
     return pending, (node, action, collision)
 
@@ -307,7 +317,11 @@ def _decide(tree: Tree, root_time: jax.Array, key: jax.Array, config: SearchConf
   """
   root = jnp.full(root_time.shape, Tree.ROOT_INDEX)
   q = jax.vmap(functools.partial(tree_lib.qvalues, lazy=config.lazy))(tree, root)
-  puct = functools.partial(tree_lib.puct_scores, c_puct=config.c_puct, lazy=config.lazy)
+
+  def puct(tree, node):
+    bounds = tree_lib.q_bounds(tree, config.lazy) if config.minmax else None
+    return tree_lib.puct_scores(tree, node, config.c_puct, config.lazy, bounds=bounds)
+
   scores = jax.vmap(puct)(tree, root)
   visits = tree.children_visits[:, Tree.ROOT_INDEX]  # [B, K]
   most = visits == jnp.max(visits, axis=-1, keepdims=True)
@@ -355,7 +369,9 @@ def search(
   index, q = _decide(tree, root.time, key_decide, config)
   visits = tree.children_visits[:, Tree.ROOT_INDEX]
   weights = visits / jnp.maximum(jnp.sum(visits, axis=-1, keepdims=True), 1)
-  mean, std = tree_lib.root_statistics(tree)
+  mean, std = tree_lib.root_statistics(tree, config.sigma_target)
+  if config.sigma_target == "policy":  # sigma_TS := the std of the policy that searched
+    std = policy_fn(root.obs)[1]
   actions = tree.children_actions[:, Tree.ROOT_INDEX]  # [B, K, A]
   batch = jnp.arange(actions.shape[0])
   output = SearchOutput(
@@ -379,8 +395,10 @@ def search(
 def make_search_fn(env: Env, networks: networks_lib.Networks, config: SearchConfig):
   """Binds `search` to an env and the networks (which see normalised observations).
 
-  Returns search_fn(params, obs_stats, root [B], key) -> SearchOutput, pure and not jitted (jit
-  it, or call it inside a jitted rollout).
+  Returns search_fn(params, obs_stats, root [B], key, reward_scale=1.0) -> SearchOutput, pure and
+  not jitted (jit it, or call it inside a jitted rollout). `reward_scale` multiplies every reward
+  the search sees, so that with reward normalisation Q = r + gamma W/N is in the value network's
+  units (the children's stored states keep the scaled reward; nothing else reads it).
   """
 
   def search_fn(
@@ -388,6 +406,7 @@ def make_search_fn(env: Env, networks: networks_lib.Networks, config: SearchConf
       obs_stats: normalizer.RunningStats,
       root: EnvState,
       key: jax.Array,
+      reward_scale: jax.Array | float = 1.0,
   ) -> SearchOutput:
     def policy_fn(obs):
       return networks.policy(params, normalizer.normalize(obs_stats, obs))
@@ -395,6 +414,10 @@ def make_search_fn(env: Env, networks: networks_lib.Networks, config: SearchConf
     def value_fn(obs):
       return networks.value(params, normalizer.normalize(obs_stats, obs))
 
-    return search(policy_fn, value_fn, env.step, root, key, config)
+    def step_fn(state, action):
+      stepped = env.step(state, action)
+      return stepped.replace(reward=stepped.reward * reward_scale)
+
+    return search(policy_fn, value_fn, step_fn, root, key, config)
 
   return search_fn

@@ -37,17 +37,39 @@ from tpo_jax import rollout as rollout_lib
 
 @struct.dataclass
 class Replay:
-  """The TPO replay buffer: the last R = M+1 search rollouts, oldest overwritten first."""
+  """The TPO replay buffer: the last R = M+1 search rollouts, oldest overwritten first.
 
-  obs: jax.Array  # [R, T, B, O]
+  Observations and rewards are stored raw and normalised with the statistics of the iteration
+  that trains on them, so a stored rollout is seen in the same units as the current one.
+  """
+
+  obs: jax.Array  # [R, T, B, O] raw observation the search started from
   mu: jax.Array  # [R, T, B, A]
   sigma: jax.Array  # [R, T, B, A]
-  reward: jax.Array  # [R, T, B]
+  reward: jax.Array  # [R, T, B] raw reward
   terminated: jax.Array  # [R, T, B]
   done: jax.Array  # [R, T, B]
-  next_obs: jax.Array  # [R, T, B, O] normalised obs reached by each step (for bootstrap)
+  next_obs: jax.Array  # [R, T, B, O] raw observation reached by each step (for bootstrap)
   valid: jax.Array  # [R] 1 once the slot holds a rollout
   cursor: jax.Array  # [] int32 slot the next rollout goes to
+
+  @classmethod
+  def init(cls, size: int, unroll: int, num_envs: int, obs_size: int, action_size: int):
+    zeros = lambda *shape: jnp.zeros((size, unroll, num_envs) + shape, jnp.float32)
+    return cls(obs=zeros(obs_size), mu=zeros(action_size), sigma=zeros(action_size),
+               reward=zeros(), terminated=zeros(), done=zeros(), next_obs=zeros(obs_size),
+               valid=jnp.zeros((size,), jnp.float32), cursor=jnp.zeros((), jnp.int32))
+
+  def push(self, tr: rollout_lib.Transition) -> Replay:
+    """Writes a search rollout ([T, B] leaves) over the oldest slot."""
+    slot = self.cursor
+    put = lambda buf, x: buf.at[slot].set(x)
+    return self.replace(
+        obs=put(self.obs, tr.raw_obs), mu=put(self.mu, tr.extras["mu"]),
+        sigma=put(self.sigma, tr.extras["sigma"]), reward=put(self.reward, tr.reward),
+        terminated=put(self.terminated, tr.terminated), done=put(self.done, tr.done),
+        next_obs=put(self.next_obs, tr.raw_next_obs), valid=self.valid.at[slot].set(1.0),
+        cursor=(slot + 1) % self.valid.shape[0])
 
 
 @struct.dataclass
@@ -55,6 +77,7 @@ class TrainState:
   params: networks_lib.Params
   opt_state: Any
   obs_stats: normalizer.RunningStats
+  reward_stats: normalizer.RewardStats
   env_state: envs_lib.EnvState  # [B]
   episodes: rollout_lib.EpisodeStats
   replay: Replay
@@ -63,9 +86,14 @@ class TrainState:
   env_steps: jax.Array  # [] int32 env steps taken (real steps; the search's are not counted)
 
 
-def make_optimizer(config: config_lib.Config) -> optax.GradientTransformation:
+def make_optimizer(
+    config: config_lib.Config, learning_rate: float | None = None
+) -> optax.GradientTransformation:
+  """Global-norm clipping then Adam. Both phases share one optimizer state (its structure does
+  not depend on the learning rate), so the TPO phase may use its own `tpo_learning_rate`."""
   return optax.chain(
-      optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate)
+      optax.clip_by_global_norm(config.max_grad_norm),
+      optax.adam(config.learning_rate if learning_rate is None else learning_rate),
   )
 
 
@@ -92,6 +120,8 @@ def search_config(config: config_lib.Config):
       state_storage=config.state_storage,
       temperature=config.temperature,
       temperature_mode=config.temperature_mode,
+      q_transform=config.q_transform,
+      sigma_target=config.sigma_target,
   )
 
 
@@ -124,133 +154,150 @@ def _sgd(loss_fn, optimizer, params, opt_state, data, key, num_epochs, minibatch
   return params, opt_state, jax.tree.map(jnp.mean, metrics)
 
 
+def _scaled_rewards(config, reward_stats: normalizer.RewardStats, rewards: jax.Array):
+  if not config.normalize_rewards:
+    return rewards
+  return normalizer.scale_rewards(reward_stats, rewards, config.reward_clip)
+
+
+def _update_reward_stats(config, state: TrainState, tr: rollout_lib.Transition):
+  if not config.normalize_rewards:
+    return state.reward_stats
+  return normalizer.update_rewards(state.reward_stats, tr.reward, tr.done, config.discount)
+
+
+def _finish(config, state: TrainState, key, params, opt_state, env_state, episodes,
+            tr: rollout_lib.Transition, reward_stats, replay, metrics):
+  """The next TrainState after an iteration of either phase, and its metrics."""
+  # The normaliser learns from this rollout's raw observations after the update, so every
+  # sample of an iteration is seen through the same statistics.
+  obs_stats = normalizer.update(state.obs_stats, tr.raw_obs)
+  metrics = {**metrics, **rollout_lib.episode_metrics(episodes),
+             "sgd/params_norm": _global_norm(params),
+             "train/reward_scale": normalizer.reward_scale(reward_stats)}
+  new = state.replace(
+      params=params, opt_state=opt_state, obs_stats=obs_stats, reward_stats=reward_stats,
+      env_state=env_state, episodes=episodes, replay=replay, key=key,
+      iteration=state.iteration + 1, env_steps=state.env_steps + tr.reward.size,
+  )
+  return new, metrics
+
+
+def _flatten_time_and_envs(data, lead: int):
+  """Merges the first `lead` axes ([T, B] of a rollout, [R, T, B] of the replay) into one."""
+  return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[lead:]), data)
+
+
+def ppo_iteration(config, env, networks, optimizer, state: TrainState):
+  """Phase 1: the policy samples a rollout; Eq. (7) on it. Returns (state, metrics)."""
+  key, key_rollout, key_sgd = jax.random.split(state.key, 3)
+  params = state.params
+
+  def act(key_act, obs, env_state):
+    mean, std = networks.policy(params, obs)
+    action = networks_lib.sample_action(key_act, mean, std)
+    return action, {"log_prob": networks_lib.gaussian_log_prob(mean, std, action)}
+
+  env_state, episodes, tr, metrics = rollout_lib.rollout(
+      env, act, functools.partial(networks.value, params), state.obs_stats, state.env_state,
+      state.episodes, key_rollout, config.unroll_length)
+  reward_stats = _update_reward_stats(config, state, tr)
+  rewards = _scaled_rewards(config, reward_stats, tr.reward)
+  advantages, targets = losses.gae(rewards, tr.value, tr.next_value, tr.terminated, tr.done,
+                                   config.discount, config.gae_lambda)
+  data = losses.PPOBatch(obs=tr.obs, action=tr.action, log_prob=tr.extras["log_prob"],
+                         value=tr.value, advantage=advantages, target=targets)
+  loss_fn = functools.partial(
+      losses.ppo_loss, networks=networks, clip_eps=config.clip_eps,
+      value_coef=config.value_coef, normalize_advantages=config.normalize_advantages)
+  params, opt_state, sgd_metrics = _sgd(
+      lambda p, b: loss_fn(p, batch=b), optimizer, params, state.opt_state,
+      _flatten_time_and_envs(data, 2), key_sgd, config.num_epochs, config.minibatch_size)
+  return _finish(config, state, key, params, opt_state, env_state, episodes, tr, reward_stats,
+                 state.replay, {**metrics, **sgd_metrics})
+
+
+def tpo_data(config, networks, params, obs_stats, reward_stats, replay: Replay) -> losses.TPOBatch:
+  """The TPO phase's training set ([R, T, B] leaves): every stored rollout, normalised with the
+  current statistics, value targets from GAE with the current value network (Eq. 5-6)."""
+  obs = normalizer.normalize(obs_stats, replay.obs)
+  values = networks.value(params, obs)
+  next_values = networks.value(params, normalizer.normalize(obs_stats, replay.next_obs))
+  rewards = _scaled_rewards(config, reward_stats, replay.reward)
+  _, targets = jax.vmap(
+      lambda r, v, nv, t, d: losses.gae(r, v, nv, t, d, config.discount, config.gae_lambda)
+  )(rewards, values, next_values, replay.terminated, replay.done)
+  weight = jnp.broadcast_to(replay.valid[:, None, None], replay.reward.shape)
+  return losses.TPOBatch(obs=obs, mu=replay.mu, sigma=replay.sigma, value=values,
+                         target=targets, weight=weight)
+
+
+def tpo_iteration(config, env, networks, optimizer, search_fn, state: TrainState):
+  """Phase 2: the tree search plays a rollout; Eq. (9) on the replay. Returns (state, metrics)."""
+  key, key_rollout, key_sgd = jax.random.split(state.key, 3)
+  params, obs_stats = state.params, state.obs_stats
+  scale = normalizer.reward_scale(state.reward_stats) if config.normalize_rewards else 1.0
+
+  def act(key_act, obs, env_state):
+    out = search_fn(params, obs_stats, env_state, key_act, scale)
+    chosen = jnp.take_along_axis(out.visits, out.action_index[:, None], axis=1)[:, 0]
+    return out.action, {"mu": out.mean, "sigma": out.std, "root_value": out.root_value,
+                        "chosen_visits": chosen.astype(jnp.float32)}
+
+  env_state, episodes, tr, metrics = rollout_lib.rollout(
+      env, act, functools.partial(networks.value, params), obs_stats, state.env_state,
+      state.episodes, key_rollout, config.unroll_length)
+  replay = state.replay.push(tr)
+  reward_stats = _update_reward_stats(config, state, tr)
+  data = tpo_data(config, networks, params, obs_stats, reward_stats, replay)
+  loss_fn = functools.partial(
+      losses.tpo_loss, networks=networks, clip_eps=config.clip_eps,
+      value_coef=config.value_coef, sigma_coef=config.sigma_coef,
+      log_sigma=config.log_sigma_loss)
+  params, opt_state, sgd_metrics = _sgd(
+      lambda p, b: loss_fn(p, batch=b), optimizer, params, state.opt_state,
+      _flatten_time_and_envs(data, 3), key_sgd, config.num_epochs, config.minibatch_size)
+  search_metrics = {
+      "search/root_value": jnp.mean(tr.extras["root_value"]),
+      "search/chosen_visits": jnp.mean(tr.extras["chosen_visits"]),
+      "search/sigma_ts": jnp.mean(tr.extras["sigma"]),
+  }
+  return _finish(config, state, key, params, opt_state, env_state, episodes, tr, reward_stats,
+                 replay, {**metrics, **sgd_metrics, **search_metrics})
+
+
 def make_train_step(
     config: config_lib.Config, env: envs_lib.Env, phases: Sequence[str] = ("ppo", "tpo")
 ):
   """Returns (init_fn(key) -> TrainState, train_step(state, use_search) -> (state, metrics))."""
   networks = make_networks(config, env)
   optimizer = make_optimizer(config)
-  num_envs, unroll = config.num_envs, config.unroll_length
-  replay_size = config.replay_iterations + 1
-  if "tpo" in phases:
-    from tpo_jax import search as search_lib
-
-    search_fn = search_lib.make_search_fn(env, networks, search_config(config))
+  num_envs = config.num_envs
 
   def init_fn(key: jax.Array) -> TrainState:
     key_params, key_env, key_state = jax.random.split(key, 3)
     params = networks.init(key_params)
     env_state = jax.vmap(env.reset)(jax.random.split(key_env, num_envs))
     obs_stats = normalizer.update(normalizer.init(env.observation_size), env_state.obs)
-    o, a = env.observation_size, env.action_size
-    zeros = lambda *shape: jnp.zeros((replay_size, unroll, num_envs) + shape, jnp.float32)
-    replay = Replay(
-        obs=zeros(o), mu=zeros(a), sigma=zeros(a), reward=zeros(), terminated=zeros(),
-        done=zeros(), next_obs=zeros(o), valid=jnp.zeros((replay_size,), jnp.float32),
-        cursor=jnp.zeros((), jnp.int32),
-    )
+    replay = Replay.init(config.replay_iterations + 1, config.unroll_length, num_envs,
+                         env.observation_size, env.action_size)
     return TrainState(
         params=params, opt_state=optimizer.init(params), obs_stats=obs_stats,
-        env_state=env_state, episodes=rollout_lib.init_episode_stats(num_envs), replay=replay,
-        key=key_state, iteration=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.int32),
+        reward_stats=normalizer.init_rewards(num_envs), env_state=env_state,
+        episodes=rollout_lib.init_episode_stats(num_envs), replay=replay, key=key_state,
+        iteration=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.int32),
     )
 
-  def _value_fn(params):
-    return functools.partial(networks.value, params)
+  if set(phases) - {"ppo", "tpo"} or not phases:
+    raise ValueError(f"phases must be a non-empty subset of ['ppo', 'tpo'], got {phases}")
+  branches = {"ppo": functools.partial(ppo_iteration, config, env, networks, optimizer)}
+  if "tpo" in phases:
+    from tpo_jax import search as search_lib  # a pure-PPO program never builds the search
 
-  def _advantages(params, tr: rollout_lib.Transition):
-    return losses.gae(tr.reward, tr.value, tr.next_value, tr.terminated, tr.done,
-                      config.discount, config.gae_lambda)
-
-  def _finish(state, key, params, opt_state, env_state, episodes, transitions, replay, metrics):
-    # The normaliser learns from this rollout's raw observations after the update, so every
-    # sample of an iteration is seen through the same statistics.
-    obs_stats = normalizer.update(state.obs_stats, transitions.raw_obs)
-    metrics = {**metrics, **rollout_lib.episode_metrics(episodes),
-               "sgd/params_norm": _global_norm(params)}
-    new = state.replace(
-        params=params, opt_state=opt_state, obs_stats=obs_stats, env_state=env_state,
-        episodes=episodes, replay=replay, key=key, iteration=state.iteration + 1,
-        env_steps=state.env_steps + num_envs * unroll,
-    )
-    return new, metrics
-
-  def ppo_iteration(state: TrainState):
-    key, key_rollout, key_sgd = jax.random.split(state.key, 3)
-    params = state.params
-
-    def act(key_act, obs, env_state):
-      mean, std = networks.policy(params, obs)
-      action = networks_lib.sample_action(key_act, mean, std)
-      return action, {"log_prob": networks_lib.gaussian_log_prob(mean, std, action)}
-
-    env_state, episodes, tr, metrics = rollout_lib.rollout(
-        env, act, _value_fn(params), state.obs_stats, state.env_state, state.episodes,
-        key_rollout, unroll)
-    advantages, targets = _advantages(params, tr)
-    data = losses.PPOBatch(obs=tr.obs, action=tr.action, log_prob=tr.extras["log_prob"],
-                           value=tr.value, advantage=advantages, target=targets)
-    loss_fn = functools.partial(
-        losses.ppo_loss, networks=networks, clip_eps=config.clip_eps,
-        value_coef=config.value_coef, normalize_advantages=config.normalize_advantages)
-    params, opt_state, sgd_metrics = _sgd(
-        lambda p, b: loss_fn(p, batch=b), optimizer, params, state.opt_state,
-        jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), data), key_sgd,
-        config.num_epochs, config.minibatch_size)
-    return _finish(state, key, params, opt_state, env_state, episodes, tr, state.replay,
-                   {**metrics, **sgd_metrics})
-
-  def tpo_iteration(state: TrainState):
-    key, key_rollout, key_sgd = jax.random.split(state.key, 3)
-    params, obs_stats = state.params, state.obs_stats
-
-    def act(key_act, obs, env_state):
-      out = search_fn(params, obs_stats, env_state, key_act)
-      chosen = jnp.take_along_axis(out.visits, out.action_index[:, None], axis=1)[:, 0]
-      return out.action, {"mu": out.mean, "sigma": out.std, "root_value": out.root_value,
-                          "chosen_visits": chosen.astype(jnp.float32)}
-
-    env_state, episodes, tr, metrics = rollout_lib.rollout(
-        env, act, _value_fn(params), obs_stats, state.env_state, state.episodes,
-        key_rollout, unroll)
-    # Push this rollout into the replay ring.
-    rp, slot = state.replay, state.replay.cursor
-    put = lambda buf, x: buf.at[slot].set(x)
-    replay = rp.replace(
-        obs=put(rp.obs, tr.obs), mu=put(rp.mu, tr.extras["mu"]),
-        sigma=put(rp.sigma, tr.extras["sigma"]), reward=put(rp.reward, tr.reward),
-        terminated=put(rp.terminated, tr.terminated), done=put(rp.done, tr.done),
-        next_obs=put(rp.next_obs, tr.next_obs), valid=rp.valid.at[slot].set(1.0),
-        cursor=(slot + 1) % replay_size)
-    # Value targets on every stored rollout, from the current value network (Eq. 5-6).
-    values = networks.value(params, replay.obs)
-    next_values = networks.value(params, replay.next_obs)
-    _, targets = jax.vmap(
-        lambda r, v, nv, t, d: losses.gae(r, v, nv, t, d, config.discount, config.gae_lambda)
-    )(replay.reward, values, next_values, replay.terminated, replay.done)
-    weight = jnp.broadcast_to(replay.valid[:, None, None], replay.reward.shape)
-    data = losses.TPOBatch(obs=replay.obs, mu=replay.mu, sigma=replay.sigma, value=values,
-                           target=targets, weight=weight)
-    loss_fn = functools.partial(
-        losses.tpo_loss, networks=networks, clip_eps=config.clip_eps,
-        value_coef=config.value_coef, sigma_coef=config.sigma_coef,
-        log_sigma=config.log_sigma_loss)
-    params, opt_state, sgd_metrics = _sgd(
-        lambda p, b: loss_fn(p, batch=b), optimizer, params, state.opt_state,
-        jax.tree.map(lambda x: x.reshape((-1,) + x.shape[3:]), data), key_sgd,
-        config.num_epochs, config.minibatch_size)
-    search_metrics = {
-        "search/root_value": jnp.mean(tr.extras["root_value"]),
-        "search/chosen_visits": jnp.mean(tr.extras["chosen_visits"]),
-        "search/sigma_ts": jnp.mean(tr.extras["sigma"]),
-    }
-    return _finish(state, key, params, opt_state, env_state, episodes, tr, replay,
-                   {**metrics, **sgd_metrics, **search_metrics})
-
-  branches = {"ppo": ppo_iteration, "tpo": tpo_iteration}
-  unknown = set(phases) - set(branches)
-  if unknown or not phases:
-    raise ValueError(f"phases must be a non-empty subset of {sorted(branches)}, got {phases}")
+    search_fn = search_lib.make_search_fn(env, networks, search_config(config))
+    tpo_optimizer = make_optimizer(config, config.tpo_learning_rate)
+    branches["tpo"] = functools.partial(
+        tpo_iteration, config, env, networks, tpo_optimizer, search_fn)
 
   def _with_all_keys(fn, keys):
     def wrapped(state):
@@ -270,7 +317,7 @@ def make_train_step(
       shapes = [jax.eval_shape(branches[p], state)[1] for p in phases]
       keys = sorted(set().union(*shapes))
       new, metrics = jax.lax.cond(
-          use_search, _with_all_keys(tpo_iteration, keys), _with_all_keys(ppo_iteration, keys),
+          use_search, _with_all_keys(branches["tpo"], keys), _with_all_keys(branches["ppo"], keys),
           state)
     metrics["train/phase_tpo"] = jnp.asarray(use_search, jnp.float32)
     return new, metrics

@@ -130,6 +130,36 @@ def qvalues(tree: Tree, node: jax.Array, lazy: bool) -> jax.Array:
   return q
 
 
+Q_TRANSFORMS = ("none", "minmax")
+
+
+def q_bounds(tree: Tree, lazy: bool) -> tuple[jax.Array, jax.Array]:
+  """MuZero's min-max statistics: the least and greatest Q (Eq. 2) over every known edge.
+
+  An edge is known once its node exists (expand="all" steps every child at creation), or once it
+  was visited (expand="lazy"). Returns (lo [], hi []); (0, 0) for a tree without known edges.
+  """
+  visits = tree.children_visits
+  mean = tree.children_value_sums / jnp.maximum(visits, 1)
+  bootstrap = jnp.where(visits > 0, mean, tree.children_values)
+  q = tree.children_rewards + tree.children_discounts * bootstrap  # [N, K]
+  known = jnp.broadcast_to((tree.node_visits > 0)[:, None], q.shape)
+  if lazy:
+    known = known & (visits > 0)
+  lo = jnp.min(jnp.where(known, q, jnp.inf))
+  hi = jnp.max(jnp.where(known, q, -jnp.inf))
+  empty = ~jnp.any(known)
+  return jnp.where(empty, 0.0, lo), jnp.where(empty, 0.0, hi)
+
+
+def normalize_q(q: jax.Array, bounds: tuple[jax.Array, jax.Array] | None) -> jax.Array:
+  """(q - lo) / (hi - lo) with the tree's bounds (in [0, 1] for known edges); q if None."""
+  if bounds is None:
+    return q
+  lo, hi = bounds
+  return (q - lo) / jnp.maximum(hi - lo, 1e-8)
+
+
 def expandable(tree: Tree, node: jax.Array, lazy: bool) -> jax.Array:
   """[K] bool: entering the edge would create a node (or, lazily, step it for the first time)."""
   unexpanded = tree.children_index[node] == Tree.UNVISITED
@@ -139,7 +169,13 @@ def expandable(tree: Tree, node: jax.Array, lazy: bool) -> jax.Array:
 
 
 def puct_scores(
-    tree: Tree, node: jax.Array, c_puct: float, lazy: bool, pending=None, virtual_loss: float = 0.0
+    tree: Tree,
+    node: jax.Array,
+    c_puct: float,
+    lazy: bool,
+    pending=None,
+    virtual_loss: float = 0.0,
+    bounds: tuple[jax.Array, jax.Array] | None = None,
 ) -> jax.Array:
   """Q + U of Eq. (1) for the K children of `node`, with a virtual loss for pending simulations.
 
@@ -154,9 +190,12 @@ def puct_scores(
   that returned the node's worst child Q, and an expandable edge that is already pending is
   blocked (-inf), so that one round does not create the same node twice.
 
+  `bounds` (from `q_bounds`; None is raw Q, as in the paper) rescales Q to the tree's [0, 1]
+  before U is added, so that c_puct means the same whatever the reward scale.
+
   Returns: [K] float32.
   """
-  q = qvalues(tree, node, lazy)
+  q = normalize_q(qvalues(tree, node, lazy), bounds)
   visits = tree.children_visits[node].astype(jnp.float32)
   if pending is None:
     return q + c_puct * tree.children_priors[node] * jnp.sqrt(jnp.sum(visits)) / (1.0 + visits)
@@ -170,12 +209,18 @@ def puct_scores(
 
 
 def select(
-    tree: Tree, c_puct: float, lazy: bool, pending=None, virtual_loss: float = 0.0
+    tree: Tree,
+    c_puct: float,
+    lazy: bool,
+    pending=None,
+    virtual_loss: float = 0.0,
+    minmax: bool = False,
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
   """Descends from the root by argmax(Q + U) until an edge without a node.
 
   Args:
     pending: None, or [N, K] int32 edges taken by earlier simulations of this round.
+    minmax: normalise Q by the tree's min-max bounds (taken once, before the descent).
   Returns:
     (leaf node [], leaf edge [], collision [], pending with this path added): the simulation ends
     on edge (node, edge); `collision` is true when every edge there was blocked, so the pick is an
@@ -187,7 +232,7 @@ def select(
 
   def body(carry):
     node, _, _, _, pending, depth = carry
-    scores = puct_scores(tree, node, c_puct, lazy, pending, virtual_loss)
+    scores = puct_scores(tree, node, c_puct, lazy, pending, virtual_loss, bounds)
     action = jnp.argmax(scores).astype(jnp.int32)
     child = tree.children_index[node, action]
     is_leaf = child == Tree.UNVISITED
@@ -197,6 +242,7 @@ def select(
       pending = pending.at[node, action].add(1)
     return jnp.where(is_leaf, node, child), action, is_leaf, collision, pending, depth + 1
 
+  bounds = q_bounds(tree, lazy) if minmax else None
   root = jnp.int32(Tree.ROOT_INDEX)
   init = (root, jnp.int32(0), jnp.bool_(False), jnp.bool_(False), pending, jnp.int32(0))
   node, action, _, collision, pending, _ = jax.lax.while_loop(cond, body, init)
@@ -305,16 +351,38 @@ def set_edges(tree: Tree, node, action, reward, discount, value, done, apply) ->
   )
 
 
-def root_statistics(tree: Tree) -> tuple[jax.Array, jax.Array]:
-  """Eq. (3) and its spread, over the root's children ([..., A] each).
+SIGMA_TARGETS = ("visits", "smoothed", "unbiased", "policy")
 
-    mu_TS = sum_k N_k / N * a_k,   sigma_TS = sqrt(sum_k N_k / N * (a_k - mu_TS)^2),  N = sum_k N_k
 
-  sigma_TS is the visit-weighted (population) standard deviation per action dimension.
+def root_statistics(tree: Tree, sigma_target: str = "visits") -> tuple[jax.Array, jax.Array]:
+  """Eq. (3) and the spread target, over the root's children ([..., A] each).
+
+    mu_TS = sum_k w_k a_k,  w_k = N_k / N,  N = sum_k N_k
+
+  sigma_TS, by `sigma_target` (docs/fidelity.md measures them):
+    "visits"    sqrt(sum_k w_k (a_k - mu_TS)^2): the visit-weighted (population) std, the
+                literal reading of the paper; it is below the policy's std whenever the visits
+                concentrate, so Eq. (8) shrinks sigma every iteration.
+    "smoothed"  the same spread with weights (N_k + 1) / (N + K), as the visit distribution of
+                google-research's `polish` TPO code: never concentrated on one child.
+    "unbiased"  the visit-weighted variance corrected for the effective number of samples
+                n = 1 / sum_k w_k^2 (Kish), times n / (n - 1), with n >= 2.
+    "policy"    not computed here (NaN): the caller puts the acting policy's std, so Eq. (8) moves
+                the mean alone and sigma stays where the PPO phase left it.
   """
   visits = tree.children_visits[..., Tree.ROOT_INDEX, :].astype(jnp.float32)
   weights = visits / jnp.maximum(jnp.sum(visits, axis=-1, keepdims=True), 1.0)
   actions = tree.children_actions[..., Tree.ROOT_INDEX, :, :]
   mean = jnp.sum(weights[..., None] * actions, axis=-2)
-  var = jnp.sum(weights[..., None] * jnp.square(actions - mean[..., None, :]), axis=-2)
+  if sigma_target == "smoothed":
+    weights = (visits + 1.0) / jnp.sum(visits + 1.0, axis=-1, keepdims=True)
+    spread_mean = jnp.sum(weights[..., None] * actions, axis=-2)
+  else:
+    spread_mean = mean
+  var = jnp.sum(weights[..., None] * jnp.square(actions - spread_mean[..., None, :]), axis=-2)
+  if sigma_target == "unbiased":
+    n_eff = jnp.maximum(1.0 / jnp.maximum(jnp.sum(jnp.square(weights), axis=-1), 1e-12), 2.0)
+    var = var * (n_eff / (n_eff - 1.0))[..., None]
+  elif sigma_target == "policy":
+    var = jnp.full_like(var, jnp.nan)
   return mean, jnp.sqrt(var)
