@@ -157,3 +157,43 @@ def test_replay_keeps_raw_observations_normalised_with_current_statistics():
   np.testing.assert_allclose(data.obs[0, 0], normalizer.normalize(state.obs_stats, first_obs),
                              rtol=1e-6)
   assert float(jnp.min(data.weight)) == 1.0  # both slots hold a rollout
+
+
+def _policy_std_and_eval(c, env, state, obs):
+  from tpo_jax import normalizer, rollout
+
+  nets = train_step.make_networks(c, env)
+  std = nets.policy(state.params, normalizer.normalize(state.obs_stats, obs))[1]
+  act = lambda k, o, s: (nets.policy(state.params, o)[0], {})
+  ret = rollout.evaluate(env, act, state.obs_stats, jax.random.PRNGKey(99), 64)["eval/return"]
+  return float(jnp.mean(std)), float(ret)
+
+
+def test_tpo_phase_keeps_its_std_and_its_ppo_start(tmp_path):
+  """Regression guard for the sigma collapse: TPO restored from a saved PPO checkpoint must keep
+  the policy's std above half its value at the switch, and its deterministic return above the
+  checkpoint's. The paper-literal targets (sigma_target="visits", c2 = 1) shrink std by ~0.87
+  per iteration and fail this."""
+  from tpo_jax import checkpoint
+  from tpo_jax import train as train_cli
+
+  c = _point_config(total_steps=16 * 16 * 32, switch_ratio=0.5)
+  env = envs.load("point", c.episode_length)
+  init_fn, step_fn = train_step.make_train_step(c, env, ("ppo", "tpo"))
+  step_fn = jax.jit(step_fn)
+  state = jax.jit(init_fn)(jax.random.PRNGKey(0))
+  for _ in range(c.switch_iteration):
+    state, _ = step_fn(state, jnp.asarray(False))
+  saver = checkpoint.Checkpointer(str(tmp_path / "checkpoints"))
+  meta = train_cli._expected_meta(c, env)
+  saver.save(c.switch_iteration, state, {**meta, "config": c.to_dict()})
+  saver.close()
+  target = jax.jit(init_fn)(jax.random.PRNGKey(1))
+  state, _ = checkpoint.restore(str(tmp_path / "checkpoints"), target, meta)
+  probe = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(5), 256)).obs
+  std_before, ret_before = _policy_std_and_eval(c, env, state, probe)
+  for _ in range(c.switch_iteration, c.num_iterations):
+    state, _ = step_fn(state, jnp.asarray(True))
+  std_after, ret_after = _policy_std_and_eval(c, env, state, probe)
+  assert std_after > 0.5 * std_before, (std_before, std_after)
+  assert ret_after >= ret_before, (ret_before, ret_after)

@@ -52,7 +52,7 @@ class Config:
   switch_ratio: float = 0.5  # ρ: iterations <= ρ·total are PPO
   sigma_coef: float = 1.0  # c2
   log_sigma_loss: bool = False  # Eq. (8) on σ (paper) or on log σ
-  sigma_target: str = "visits"  # σ_TS: visits | smoothed | unbiased | policy (docs/fidelity.md)
+  sigma_target: str = "policy"  # σ_TS: policy | visits | smoothed | unbiased (docs/fidelity.md)
   tpo_learning_rate: float = 3e-4  # Adam's step in the TPO phase (Table 2: 3e-4 and 9e-4)
   replay_iterations: int = 0  # M: past TPO iterations kept beside the current one
   # Tree search (Table 2; see docs/search.md).
@@ -64,7 +64,7 @@ class Config:
   temperature: float = 5.0
   temperature_mode: str = "threshold"
   prior: str = "density"
-  q_transform: str = "none"  # Q in PUCT: none (raw, paper) | minmax (the tree's [0, 1])
+  q_transform: str = "minmax"  # Q in PUCT: minmax (the tree's [0, 1]) | none (raw, paper)
   expand: str = "all"
   state_storage: str = "edges"
   parallel_simulations: int = 1
@@ -139,6 +139,9 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 # Per-env diffs, by preset ("*" applies to every preset).
 ENV_DIFFS: dict[str, dict[str, dict[str, Any]]] = {
+    # The proving ground (gymnax): the Gym tasks' own time limits.
+    "pendulum": {"*": {"episode_length": 200}},
+    "mountaincar": {"*": {"episode_length": 999}},
     "point": {
         "*": {"episode_length": 50},
         "paper": {"total_steps": 2048 * 40, "num_envs": 64, "unroll_length": 32},

@@ -55,7 +55,8 @@ TPO_FIELDS = ("switch_ratio", "sigma_coef", "log_sigma_loss", "replay_iterations
 # batched step is launch-bound: about the same for 1 or a few thousand envs, so a search step of
 # B x K states costs what a rollout step of B does (see config.PRESETS). point is pure JAX: ~0.
 MS_PER_BATCHED_STEP = {"ant": 57.0, "humanoid": 110.0, "halfcheetah": 60.0, "hopper": 60.0,
-                       "swimmer": 60.0, "walker2d": 60.0, "point": 0.1}
+                       "swimmer": 60.0, "walker2d": 60.0, "point": 0.1, "pendulum": 0.1,
+                       "mountaincar": 0.1}
 ESTIMATE_DEVICE = "one H100"
 
 # --small: the smoke preset's sizes override the spec's own, so any spec runs on CPU in minutes.
