@@ -9,12 +9,19 @@ into a temporary folder and renames it when complete, so a crash mid-save leaves
 checkpoint usable; temporaries a crash leaves behind are removed on the next open. The step is the
 global iteration counter, which only grows across phases (orbax skips a save whose step is not
 above the latest).
+
+After orbax commits a step, `files.json` beside it lists the size and CRC-32 of every file the
+step holds, so damage (a truncated or altered array file) is found by `verify` before anything is
+compiled or read by orbax. A save that fails (a full disk) removes its partial step and keeps the
+previous one.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
+import zlib
 from typing import Any
 
 import jax
@@ -23,6 +30,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 FORMAT_VERSION = 1
+MANIFEST = "files.json"  # beside state/ and meta/ in each step folder
 
 
 class CheckpointError(RuntimeError):
@@ -96,24 +104,131 @@ class Checkpointer:
     self._manager = ocp.CheckpointManager(self.directory, options=options)
 
   def save(self, step: int, state: Any, meta: dict) -> None:
+    """Saves `step`; on any failure (e.g. a full disk) removes what it wrote and raises
+    CheckpointError naming the step that is kept."""
     meta = {**meta, "format_version": FORMAT_VERSION, "step": int(step)}
     state = jax.tree.map(_fill_empty, state)
-    self._manager.save(
-        int(step),
-        args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
-        force=True)
-    self._manager.wait_until_finished()
+    step_dir = os.path.join(self.directory, str(int(step)))
+    try:
+      self._manager.save(
+          int(step),
+          args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                  meta=ocp.args.JsonSave(meta)),
+          force=True)
+      self._manager.wait_until_finished()
+      write_manifest(step_dir)
+    except Exception as e:  # orbax and tensorstore raise many kinds; OSError for a full disk
+      _clean_temporaries(self.directory)
+      if os.path.isdir(step_dir):
+        shutil.rmtree(step_dir, ignore_errors=True)
+      kept = latest_complete(self.directory)
+      raise CheckpointError(
+          f"could not save checkpoint {step} in {self.directory} ({_reason(e)}); "
+          + (f"checkpoint {kept} is kept" if kept is not None else "no earlier checkpoint exists")
+      ) from None
 
   def close(self) -> None:
     self._manager.close()
 
 
-def read_meta(path: str) -> tuple[str, int, dict]:
-  """(checkpoints_dir, step, meta) of the checkpoint at `path`; clear errors when unusable."""
-  directory, step = resolve(path)
-  step_dir = os.path.join(directory, str(step))
+def _reason(e: BaseException) -> str:
+  """A short, one-line reason: the OS's words for an OSError, else the exception's first line."""
+  while not isinstance(e, OSError) and e.__cause__ is not None:
+    e = e.__cause__
+  if isinstance(e, OSError) and e.strerror:
+    return e.strerror
+  text = str(e).strip().splitlines()
+  return type(e).__name__ + (f": {text[0][:200]}" if text else "")
+
+
+def _files(step_dir: str) -> dict[str, tuple[int, int]]:
+  """{relative path: (size, crc32)} of every file of a step, the manifest left out."""
+  out = {}
+  for root, _, names in os.walk(step_dir):
+    for name in names:
+      full = os.path.join(root, name)
+      rel = os.path.relpath(full, step_dir)
+      if rel == MANIFEST:
+        continue
+      crc = 0
+      with open(full, "rb") as f:
+        while chunk := f.read(1 << 20):
+          crc = zlib.crc32(chunk, crc)
+      out[rel] = (os.path.getsize(full), crc)
+  return out
+
+
+def write_manifest(step_dir: str) -> None:
+  """Records the size and CRC-32 of each file of a committed step (read back by `verify`)."""
+  files = {rel: {"size": size, "crc32": crc} for rel, (size, crc) in _files(step_dir).items()}
+  tmp = os.path.join(step_dir, MANIFEST + ".tmp")
+  with open(tmp, "w") as f:
+    json.dump({"format_version": FORMAT_VERSION, "files": files}, f)
+    f.flush()
+    os.fsync(f.fileno())
+  os.replace(tmp, os.path.join(step_dir, MANIFEST))
+
+
+def verify(step_dir: str) -> None:
+  """Raises CheckpointError (one line) if a step is incomplete or its files differ from what was
+  saved. Reads only files, never orbax: nothing is compiled and no array is built. Steps saved
+  before manifests existed are checked for completeness only."""
   if not os.path.isfile(os.path.join(step_dir, "commit_success.txt")):
     raise CheckpointError(f"checkpoint {step_dir} is incomplete (its save never finished)")
+  path = os.path.join(step_dir, MANIFEST)
+  if not os.path.exists(path):
+    return
+  try:
+    with open(path) as f:
+      saved = json.load(f)["files"]
+  except (OSError, ValueError, KeyError, TypeError):
+    raise CheckpointError(f"checkpoint {step_dir} is damaged: its {MANIFEST} does not "
+                          f"parse") from None
+  found = _files(step_dir)
+  for rel, want in sorted(saved.items()):
+    if rel not in found:
+      raise CheckpointError(f"checkpoint {step_dir} is damaged: {rel} is missing")
+    size, crc = found[rel]
+    if size != want.get("size"):
+      raise CheckpointError(f"checkpoint {step_dir} is damaged: {rel} is {size} bytes, saved "
+                            f"as {want.get('size')}")
+    if crc != want.get("crc32"):
+      raise CheckpointError(f"checkpoint {step_dir} is damaged: {rel} does not match its "
+                            f"saved checksum")
+
+
+def newest_intact(directory: str) -> tuple[int | None, list[tuple[int, str]]]:
+  """(newest step that passes `verify` and whose metadata reads, [(newer damaged step, why)])."""
+  damaged = []
+  for step in reversed(_complete_steps(directory)):
+    try:
+      read_meta(os.path.join(directory, str(step)))
+      return step, damaged
+    except CheckpointError as e:
+      damaged.append((step, str(e)))
+  return None, damaged
+
+
+def set_aside(directory: str, step: int) -> str:
+  """Moves a damaged step out of the checkpoints folder (kept, never deleted); returns where."""
+  target = os.path.join(os.path.dirname(os.path.abspath(directory)), "damaged_checkpoints",
+                        str(step))
+  if os.path.exists(target):
+    target += f"-{len(os.listdir(os.path.dirname(target)))}"
+  os.makedirs(os.path.dirname(target), exist_ok=True)
+  shutil.move(os.path.join(directory, str(step)), target)
+  return target
+
+
+def read_meta(path: str) -> tuple[str, int, dict]:
+  """(checkpoints_dir, step, meta) of the checkpoint at `path`; clear errors when unusable.
+
+  Verifies the step's files against its manifest first (`verify`), so that a damaged
+  checkpoint is reported here, in one line, before anything is compiled.
+  """
+  directory, step = resolve(path)
+  step_dir = os.path.join(directory, str(step))
+  verify(step_dir)
   try:
     manager = ocp.CheckpointManager(directory)
     meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta

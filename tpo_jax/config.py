@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from typing import Any
 
 from tpo_jax import envs
@@ -251,3 +252,29 @@ def validate(c: Config) -> None:
   for name, choices in _CHOICES.items():
     need(getattr(c, name) in choices,
          f"{name} must be one of {', '.join(choices)}, got {getattr(c, name)!r}")
+  # Optimisation and losses.
+  need(c.seed >= 0, f"seed must be >= 0, got {c.seed}")
+  need(c.max_grad_norm > 0, f"max_grad_norm must be positive, got {c.max_grad_norm}")
+  need(c.clip_eps > 0, f"clip_eps (PPO's epsilon) must be positive, got {c.clip_eps}")
+  need(c.value_coef >= 0, f"value_coef (c1) must be >= 0, got {c.value_coef}")
+  need(c.init_std > 0, f"init_std must be positive, got {c.init_std}")
+  need(c.sigma_coef >= 0, f"sigma_coef (c2) must be >= 0, got {c.sigma_coef}")
+  # Tree search: the same ranges search.SearchConfig enforces, checked here for every mode so
+  # that a bad value never reaches a compile (or, in pair mode, the end of the PPO branch).
+  need(c.c_puct >= 0, f"c_puct must be >= 0, got {c.c_puct}")
+  need(c.virtual_loss >= 0, f"virtual_loss must be >= 0, got {c.virtual_loss}")
+  if c.temperature_mode == "softmax":
+    need(c.temperature > 0, f"temperature must be > 0 with temperature_mode softmax, got "
+         f"{c.temperature}")
+  else:
+    need(c.temperature >= 0, f"temperature must be >= 0, got {c.temperature}")
+  for name, value in dataclasses.asdict(c).items():
+    if isinstance(value, float) and not math.isfinite(value):
+      raise ConfigError(f"{name} must be a finite number, got {value}")
+
+
+def with_overrides(config: Config, overrides: dict[str, Any], source: str = "overrides") -> Config:
+  """`config` with `overrides` applied (coerced like the CLI's strings), validated."""
+  config = _apply(config, overrides, source)
+  validate(config)
+  return config

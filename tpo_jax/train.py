@@ -17,11 +17,13 @@ import dataclasses
 import json
 import math
 import os
+import re
 import signal
 import sys
 import time
 
 from tpo_jax import checkpoint as checkpoint_lib
+from tpo_jax import cli
 from tpo_jax import config as config_lib
 
 MODES = ("pair", "tpo", "ppo")
@@ -38,62 +40,242 @@ class NonFiniteError(TrainError):
 # ------------------------------------------------------------------------------------------------
 # Command line.
 
+# Settings a resumed run may change; every other one comes from the run's own config.json.
+# total_steps extends (or shortens) a run, as long as the switch point it moves has not been
+# reached; the others do not touch the training state (num_devices re-splits the same batch).
+RESUMABLE = ("total_steps", "checkpoint_every", "max_to_keep", "num_devices")
+# Keys of a run's config.json beside the config fields.
+RECORD_KEYS = ("mode", "phases", "restore", "resumes")
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._=+-]*$")
 
-class _Parser(argparse.ArgumentParser):
-  def error(self, message):  # one line, not argparse's usage block
-    raise config_lib.ConfigError(f"{message} (see --help)")
+_EPILOG = """\
+modes:
+  pair   PPO for the whole budget, checkpointed at the switch point rho*N, then TPO branched
+         from that checkpoint (the paper's side-by-side comparison; default)
+  tpo    Algorithm 1 alone: PPO up to rho*N, then tree search, in one program
+  ppo    PPO alone
+
+{presets}
+
+examples:
+  python -m tpo_jax.train --env point --preset smoke --name try
+  python -m tpo_jax.train --resume --name try            # every setting from runs/try/config.json
+  python -m tpo_jax.train --resume --name try --total_steps 1e6   # extend it
+  python -m tpo_jax.train --env hopper --mode tpo --restore runs/<run>/ppo/checkpoints/976
+
+A resumed run takes every setting from its own config.json; only {resumable} may change.
+Negative values parse in both forms: --learning_rate -1e-3 and --learning_rate=-1e-3.
+"""
 
 
 def build_parser() -> argparse.ArgumentParser:
-  p = _Parser(prog="python -m tpo_jax.train", description=__doc__.split("\n")[0])
-  p.add_argument("--env", default="ant")
-  p.add_argument("--preset", default="paper")
-  p.add_argument("--mode", default="pair")
-  p.add_argument("--name", default=None, help="run name under run_dir (default: generated)")
-  p.add_argument("--resume", action="store_true", help="continue an existing run directory")
-  p.add_argument("--restore", default=None, help="start from this checkpoint (e.g. a PPO one)")
-  p.add_argument("--config", default=None, help="JSON file of config overrides")
-  p.add_argument("--no-progress", action="store_true")
+  from tpo_jax import envs
+
+  p = cli.Parser(prog="python -m tpo_jax.train", description=__doc__.split("\n")[0],
+                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                 epilog=_EPILOG.format(presets=cli.presets_text(), resumable=", ".join(RESUMABLE)))
+  p.add_argument("--env", default=None, metavar="ENV",
+                 help=f"the task: {', '.join(envs.ALL_ENVS)} (default ant)")
+  p.add_argument("--preset", default=None, metavar="PRESET",
+                 help=f"base settings: {', '.join(config_lib.PRESETS)} (default paper; below)")
+  p.add_argument("--mode", default=None, metavar="MODE",
+                 help=f"{', '.join(MODES)} (default pair; below)")
+  p.add_argument("--name", default=None,
+                 help="run folder under run_dir: letters, digits and . _ - = + "
+                      "(default <env>-<preset>-s<seed>-<time>)")
+  p.add_argument("--resume", action="store_true",
+                 help="continue the run --name from its newest intact checkpoint, with its own "
+                      "saved settings")
+  p.add_argument("--restore", default=None, metavar="CHECKPOINT",
+                 help="start from another run's checkpoint (e.g. a PPO one; modes tpo and ppo)")
+  p.add_argument("--config", default=None, metavar="FILE.json",
+                 help="JSON object of config fields; flags on the command line override it")
+  p.add_argument("--no-progress", action="store_true", help="no progress bar")
   p.add_argument("--distributed", action="store_true",
                  help="multi-host: join the other processes first (docs/multi_gpu.md)")
-  for field in dataclasses.fields(config_lib.Config):
-    if field.name in ("env", "preset"):
-      continue
-    p.add_argument(f"--{field.name}", default=None, help=f"(default {field.default})")
+  cli.add_config_flags(p, skip=("env", "preset"))
   return p
 
 
-def parse(argv: list[str]) -> tuple[argparse.Namespace, config_lib.Config]:
-  """Parses flags into (args, effective config); raises ConfigError with one line."""
-  args = build_parser().parse_args(argv)
-  if args.mode not in MODES:
-    raise config_lib.ConfigError(f"unknown mode {args.mode!r}; valid modes: {', '.join(MODES)}")
+def _explicit(args: argparse.Namespace) -> dict:
+  """The config fields the command line sets (the --config file's, then the flags')."""
   overrides = config_lib.load_file(args.config) if args.config else {}
+  for flag in ("env", "preset"):
+    given, in_file = getattr(args, flag), overrides.get(flag)
+    if given is not None and in_file is not None and given != in_file:
+      raise config_lib.ConfigError(f"--config {args.config} sets {flag} {in_file!r} and the "
+                                   f"command line --{flag} {given!r}; give it once")
   for field in dataclasses.fields(config_lib.Config):
     value = getattr(args, field.name, None)
-    if value is not None and field.name not in ("env", "preset"):
+    if value is not None:
       overrides[field.name] = value
-  config = config_lib.make(args.env, args.preset, overrides)
+  return overrides
+
+
+def parse(argv: list[str]) -> tuple[argparse.Namespace, config_lib.Config]:
+  """Parses flags into (args, effective config); raises ConfigError with one line.
+
+  With --resume the config is the run's own (read from its config.json, `resume_config`), and
+  args.mode is the run's mode. args.resume_changes lists the settings this resume changes.
+  """
+  args = build_parser().parse_args(argv)
+  if args.mode is not None and args.mode not in MODES:
+    raise config_lib.ConfigError(f"unknown mode {args.mode!r}; valid modes: {', '.join(MODES)}")
   if args.resume and args.restore:
     raise config_lib.ConfigError("use either --resume (this run) or --restore (another run)")
   if args.resume and not args.name:
     raise config_lib.ConfigError("--resume needs --name of the run to continue")
-  return args, config
+  if args.name is not None:
+    check_name(args.name)
+  overrides = _explicit(args)
+  args.resume_changes, args.record = {}, {}
+  if args.resume:
+    config, args.record, args.resume_changes = resume_config(args, overrides)
+    args.mode = args.record["mode"]
+    return args, config
+  env = overrides.pop("env", None) or "ant"
+  preset = overrides.pop("preset", None) or "paper"
+  args.mode = args.mode or "pair"
+  if args.mode == "pair" and args.restore:
+    raise config_lib.ConfigError("--restore is for --mode tpo or ppo; pair mode makes its own "
+                                 "checkpoint")
+  return args, config_lib.make(env, preset, overrides)
 
 
-def prepare_run_dir(config: config_lib.Config, name: str | None, resume: bool) -> str:
-  """The run directory; an existing one is reused only with --resume."""
+def check_name(name: str) -> None:
+  """A run name is one folder under run_dir: never a path, never outside it."""
+  if not _NAME.match(name) or name in (".", ".."):
+    raise config_lib.ConfigError(
+        f"--name {name!r}: use letters, digits and . _ - = + only, starting with a letter or "
+        f"digit (one folder under run_dir; no '/', no '..')")
+
+
+def read_record(run_dir: str) -> dict:
+  """A run's config.json: its config fields plus mode (and restore, resumes) as it started.
+
+  Runs made before the mode was recorded: a pair run is recognised by its ppo/ branch, and a
+  single-branch run by its phases.
+  """
+  path = os.path.join(run_dir, "config.json")
+  if not os.path.isfile(path) and os.path.isfile(os.path.join(run_dir, "ppo", "config.json")):
+    path = os.path.join(run_dir, "ppo", "config.json")
+    mode = "pair"
+  else:
+    mode = None
+  if not os.path.isfile(path):
+    why = "does not exist" if not os.path.isdir(run_dir) else "holds no config.json"
+    raise TrainError(f"--resume: run directory {run_dir} {why}; nothing to resume (start it "
+                     f"without --resume)")
+  try:
+    with open(path) as f:
+      record = json.load(f)
+  except (OSError, ValueError) as e:
+    raise TrainError(f"--resume: cannot read {path} ({e})") from None
+  if not isinstance(record, dict):
+    raise TrainError(f"--resume: {path} is not a run's config")
+  if mode is None:
+    mode = record.get("mode") or {("ppo",): "ppo", ("ppo", "tpo"): "tpo"}.get(
+        tuple(record.get("phases") or ()), "pair")
+  return {**record, "mode": mode}
+
+
+def _progress(run_dir: str) -> int:
+  """The newest complete checkpoint iteration of a run, over its branches (0: none)."""
+  steps = [checkpoint_lib.latest_complete(os.path.join(run_dir, *sub, "checkpoints"))
+           for sub in ((), ("ppo",), ("tpo",))]
+  return max([s for s in steps if s is not None], default=0)
+
+
+def resume_config(args: argparse.Namespace, overrides: dict) -> tuple[config_lib.Config, dict,
+                                                                      dict]:
+  """(config, record, changes) of the run to resume, from its config.json and the flags.
+
+  A flag that would change a setting outside RESUMABLE is refused (one line); so are env, preset
+  or mode flags that differ from the run's. `changes` is {field: (old, new)}.
+  """
+  root = overrides.get("run_dir") or config_lib.BASE.run_dir
+  run_dir = os.path.abspath(os.path.join(root, args.name))
+  record = read_record(run_dir)
+  fields = {f.name for f in dataclasses.fields(config_lib.Config)}
+  unknown = [k for k in record if k not in fields and k not in RECORD_KEYS]
+  if unknown:
+    raise TrainError(f"--resume: {run_dir}/config.json has unknown setting {unknown[0]!r}")
+  try:
+    saved = config_lib.from_dict({k: v for k, v in record.items() if k in fields})
+  except config_lib.ConfigError as e:
+    raise TrainError(f"--resume: {run_dir}/config.json is not usable: {e}") from None
+  conflicts = [f"mode ({record['mode']} there, {args.mode} here)"] if (
+      args.mode is not None and args.mode != record["mode"]) else []
+  overrides = {**overrides, "run_dir": saved.run_dir}  # where the run is found is no setting
+  try:
+    config = config_lib.with_overrides(saved, overrides, "the command line")
+  except config_lib.ConfigError as e:
+    raise config_lib.ConfigError(f"--resume: {e}") from None
+  changes = {f: (getattr(saved, f), getattr(config, f)) for f in sorted(fields)
+             if getattr(saved, f) != getattr(config, f)}
+  conflicts += [f"{f} ({old!r} there, {new!r} here)" for f, (old, new) in changes.items()
+                if f not in RESUMABLE]
+  if conflicts:
+    raise config_lib.ConfigError(
+        f"--resume takes every setting from {run_dir}/config.json, and these flags differ: "
+        f"{', '.join(conflicts)}; drop them (only {', '.join(RESUMABLE)} may change on resume), "
+        f"or start a new run under another --name")
+  done = _progress(run_dir)
+  if config.num_iterations < done:
+    raise config_lib.ConfigError(
+        f"--resume: total_steps {config.total_steps} is {config.num_iterations} iterations, but "
+        f"the run has a checkpoint at iteration {done} already")
+  if (record["mode"] != "ppo" and config.switch_iteration != saved.switch_iteration
+      and done >= min(config.switch_iteration, saved.switch_iteration)):
+    raise config_lib.ConfigError(
+        f"--resume: total_steps {config.total_steps} moves the switch point from iteration "
+        f"{saved.switch_iteration} to {config.switch_iteration}, and the run is past it "
+        f"(iteration {done}); keep total_steps, or start a new run")
+  return config, record, changes
+
+
+def resume_command(run_dir: str) -> str:
+  """The command that continues `run_dir` exactly, whatever flags started it."""
+  root, name = os.path.split(os.path.abspath(run_dir))
+  cmd = f"python -m tpo_jax.train --resume --name {name}"
+  if root != os.path.abspath(config_lib.BASE.run_dir):
+    cmd += f" --run_dir {root}"
+  return cmd
+
+
+def run_dir_for(config: config_lib.Config, name: str | None) -> str:
+  """The absolute run directory (not created); a generated name when `name` is None."""
   if name is None:
     name = f"{config.env}-{config.preset}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
-  run_dir = os.path.abspath(os.path.join(config.run_dir, name))
+  check_name(name)
+  return os.path.abspath(os.path.join(config.run_dir, name))
+
+
+def prepare_run_dir(config: config_lib.Config, name: str | None, resume: bool,
+                    create: bool = True) -> str:
+  """The run directory; an existing one is reused only with --resume. Created when `create`."""
+  run_dir = run_dir_for(config, name)
   exists = os.path.isdir(run_dir) and os.listdir(run_dir)
   if exists and not resume:
     raise TrainError(f"run directory {run_dir} already exists; continue it with "
-                     f"--resume --name {name}, or pick another --name")
+                     f"{resume_command(run_dir)}, or pick another --name")
   if resume and not exists:
     raise TrainError(f"--resume: run directory {run_dir} does not exist")
-  os.makedirs(run_dir, exist_ok=True)
+  if create:
+    make_dirs(run_dir)
   return run_dir
+
+
+def make_dirs(path: str) -> None:
+  """os.makedirs, and a probe write: a read-only or full disk is one line (TrainError)."""
+  try:
+    os.makedirs(path, exist_ok=True)
+    probe = os.path.join(path, ".write-test")
+    with open(probe, "w") as f:
+      f.write("ok")
+    os.remove(probe)
+  except OSError as e:
+    raise TrainError(f"cannot write to run directory {path}: {e.strerror or e}") from None
 
 
 # ------------------------------------------------------------------------------------------------
@@ -104,14 +286,6 @@ def _expected_meta(config, env) -> dict:
   return {"env": config.env, "observation_size": env.observation_size,
           "action_size": env.action_size, "hidden_sizes": list(config.hidden_sizes),
           "num_envs": config.num_envs, "num_seeds": config.num_seeds}
-
-
-def _enable_compilation_cache() -> None:
-  import jax
-
-  cache = os.environ.get("TPO_JAX_CACHE", os.path.join(os.getcwd(), ".cache", "jax"))
-  jax.config.update("jax_compilation_cache_dir", cache)
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 
 
 def _host_row(metrics: dict, seeds: int) -> dict:
@@ -133,11 +307,42 @@ def _uses_search(phases, iteration: int, switch_iteration: int) -> bool:
   return tuple(phases) == ("tpo",) or iteration >= switch_iteration
 
 
-def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restore: str | None = None,
-          resume: bool = False, progress: bool = True, keep_steps: tuple[int, ...] = ()) -> dict:
+def _resume_source(ckpt_dir: str, restore: str | None) -> str | None:
+  """What a resumed run starts from: its newest intact checkpoint (damaged newer ones are moved
+  to damaged_checkpoints/, saying so), else `restore`, else nothing (the beginning)."""
+  step, damaged = checkpoint_lib.newest_intact(ckpt_dir)
+  if damaged and step is None:
+    raise TrainError(
+        f"--resume: every checkpoint in {ckpt_dir} is damaged ({damaged[0][1]}); nothing was "
+        f"changed; to start this run again from the beginning, move {ckpt_dir} away and resume")
+  for bad, why in damaged:
+    where = checkpoint_lib.set_aside(ckpt_dir, bad)
+    print(f"resume: {why}; moved it to {where}; falling back to checkpoint {step}", flush=True)
+  if step is not None:
+    return os.path.join(ckpt_dir, str(step))
+  if restore:
+    print(f"resume: no checkpoint in {ckpt_dir} yet; starting again from {restore}", flush=True)
+    return restore
+  print(f"resume: no checkpoint in {ckpt_dir} yet; starting the run from the beginning with its "
+        f"saved config", flush=True)
+  return None
+
+
+def _postfix(phase: str, env_steps: int, sps: float | None, ret: float) -> str:
+  """The progress bar's text; sps is shown once known (the first iteration holds the compile)."""
+  speed = f"{sps:,.0f}" if sps is not None else "…"
+  return f"{phase} steps={env_steps:,} sps={speed} return={ret:.1f}"
+
+
+def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"),
+          restore: str | None = None, resume: bool = False, progress: bool = True,
+          keep_steps: tuple[int, ...] = (), record: dict | None = None) -> dict:
   """Trains from scratch, from `restore`, or (resume) from the run's own latest checkpoint.
 
-  Returns the final metrics (host floats). Writes config.json, metrics.*, tb/, checkpoints/.
+  With `resume`, the newest intact checkpoint of the run is used (damaged newer ones are set
+  aside); without any, `restore` if given, else the beginning. `record` adds keys (mode, ...) to
+  config.json. Returns the final metrics (host floats). Writes config.json, metrics.*, tb/,
+  checkpoints/.
   """
   import jax
   import jax.numpy as jnp
@@ -151,18 +356,13 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restor
   mesh = parallel.make_mesh(parallel.resolve_num_devices(config))  # checks B % D before compiling
   expected = _expected_meta(config, env)
   ckpt_dir = os.path.join(run_dir, "checkpoints")
-  source = None
-  if resume:
-    if checkpoint_lib.latest_complete(ckpt_dir) is None:
-      raise TrainError(f"--resume: no complete checkpoint in {ckpt_dir}")
-    source = ckpt_dir
-  elif restore:
-    source = restore
-  if source:  # read and check the metadata before compiling anything
+  source = _resume_source(ckpt_dir, restore) if resume else restore
+  if source:  # verify the files and check the metadata before compiling anything
     checkpoint_lib.check_compatible(checkpoint_lib.read_meta(source)[2], expected, source)
 
+  make_dirs(run_dir)
   with open(os.path.join(run_dir, "config.json"), "w") as f:
-    json.dump({**config.to_dict(), "phases": list(phases)}, f, indent=2)
+    json.dump({**config.to_dict(), "phases": list(phases), **(record or {})}, f, indent=2)
 
   init_fn, step_fn = train_step_lib.make_train_step(config, env, phases)
   seeds = config.num_seeds
@@ -219,7 +419,11 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restor
   interrupted = {"flag": False}
 
   def on_sigint(signum, frame):
+    if interrupted["flag"]:  # a second Ctrl-C stops now, without the save
+      raise KeyboardInterrupt
     interrupted["flag"] = True
+    print("\nstopping after this iteration's checkpoint (Ctrl-C again to stop now)",
+          file=sys.stderr, flush=True)
 
   old_handler = signal.signal(signal.SIGINT, on_sigint)
   final_path = os.path.join(run_dir, "final_metrics.json")
@@ -234,7 +438,8 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restor
       metrics = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
       seconds = time.time() - tick
       env_steps = int(np.max(jax.device_get(state.env_steps)))
-      if steps_start is None:  # the first iteration includes the compile
+      known = steps_start is not None
+      if not known:  # the first iteration includes the compile
         sps_start, steps_start = time.time(), env_steps
       sps = (env_steps - steps_start) / max(time.time() - sps_start, 1e-9)
       row = _host_row(metrics, seeds)
@@ -245,8 +450,12 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restor
                                                                                "sgd/"))):
         bad = [k for k in row if k.startswith(("ppo/", "tpo/", "sgd/"))
                and not math.isfinite(row[k])]
-        raise NonFiniteError(f"non-finite {', '.join(bad)} at iteration {it + 1}; the last good "
-                             f"checkpoint is kept in {ckpt_dir}")
+        good = checkpoint_lib.latest_complete(ckpt_dir)
+        kept = (f"the last good checkpoint, iteration {good}, is kept in {ckpt_dir}"
+                if good is not None else "no checkpoint was saved before it")
+        raise NonFiniteError(f"non-finite {', '.join(bad)} at iteration {it + 1}; {kept}; a "
+                             f"resume would repeat it: start a new run (another --name) with "
+                             f"other settings, e.g. a lower learning_rate")
       if it + 1 in eval_at:
         row.update(_host_row(jax.device_get(evaluate(state)), seeds))
       writer.write(env_steps, row)
@@ -254,12 +463,12 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restor
       if bar is not None:
         ret = row.get("train/return", float("nan"))
         phase = "tpo" if _uses_search(phases, it, config.switch_iteration) else "ppo"
-        bar.set_postfix_str(f"{phase} steps={env_steps:,} sps={sps:,.0f} return={ret:.1f}")
+        bar.set_postfix_str(_postfix(phase, env_steps, sps if known else None, ret))
         bar.update(1)
-      if (it + 1) % config.checkpoint_every == 0 or it + 1 in (config.switch_iteration, end):
+      due = (it + 1) % config.checkpoint_every == 0 or it + 1 in (config.switch_iteration, end)
+      if due or interrupted["flag"]:  # one save per iteration, Ctrl-C or not
         save(state, it + 1)
       if interrupted["flag"]:
-        save(state, it + 1)
         raise KeyboardInterrupt
   finally:
     signal.signal(signal.SIGINT, old_handler)
@@ -285,10 +494,8 @@ def run_pair(config, run_dir, progress=True) -> dict:
     resume_ppo = checkpoint_lib.latest_complete(os.path.join(ppo_dir, "checkpoints")) is not None
     print(f"PPO branch: {config.num_iterations} iterations -> {ppo_dir}"
           + (" (resuming)" if resume_ppo else ""))
-    os.makedirs(ppo_dir, exist_ok=True)
     ppo = train(config, ppo_dir, ("ppo",), resume=resume_ppo, progress=progress,
                 keep_steps=(switch,))
-  os.makedirs(tpo_dir, exist_ok=True)
   resume_tpo = checkpoint_lib.latest_complete(os.path.join(tpo_dir, "checkpoints")) is not None
   source = os.path.join(ppo_dir, "checkpoints", str(switch))
   origin = "resuming its own checkpoint" if resume_tpo else f"from {source}"
@@ -301,42 +508,111 @@ def run_pair(config, run_dir, progress=True) -> dict:
   return summary
 
 
+def _checkpoint_note(run_dir: str, mode: str) -> str:
+  """Which checkpoints a run holds, in words, for the interrupted message."""
+  branches = ("ppo", "tpo") if mode == "pair" else ("",)
+  notes = []
+  for b in branches:
+    step = checkpoint_lib.latest_complete(os.path.join(run_dir, b, "checkpoints"))
+    if step is not None:
+      notes.append(f"{b + ' ' if b else ''}checkpoint {step}")
+  if not notes:
+    return "before the first checkpoint (a resume starts the run again from the beginning)"
+  return f"{' and '.join(notes)} saved in {run_dir}"
+
+
+def _next_steps(run_dir: str, mode: str) -> str:
+  """Where the results are and the commands to look at them, for the end of a run."""
+  rel = os.path.relpath(run_dir)
+  rel = run_dir if rel.startswith("..") else rel
+  agent = os.path.join(rel, "tpo") if mode == "pair" else rel
+  files = "ppo/ tpo/ summary.json" if mode == "pair" else (
+      "config.json metrics.csv metrics.jsonl tb/ checkpoints/ final_metrics.json")
+  return (f"results: {rel}/ ({files})\n"
+          f"next:  python -m tpo_jax.evaluate {agent} --episodes 10 --render episode.html\n"
+          f"       make tensorboard RUN={rel}")
+
+
 def main(argv: list[str] | None = None) -> int:
+  cli.silence_import_noise()
+  created = None
+  # ---- checks that need no compile; nothing is created before the run is accepted ----
   try:
     args, config = parse(sys.argv[1:] if argv is None else argv)
     if args.distributed or os.environ.get("JAX_COORDINATOR_ADDRESS"):
       from tpo_jax import parallel
 
       parallel.initialize_distributed()  # before anything else touches jax
-    run_dir = prepare_run_dir(config, args.name, args.resume)
+    run_dir = prepare_run_dir(config, args.name, args.resume, create=False)
     if args.restore:  # fail before compiling on a bad checkpoint
       checkpoint_lib.read_meta(args.restore)
+    from tpo_jax import parallel
+
+    parallel.resolve_num_devices(config)  # more devices than there are: refused here
+    created = None if os.path.isdir(run_dir) else run_dir
+    make_dirs(run_dir)
+    restore = os.path.abspath(args.restore) if args.restore else args.record.get("restore")
+    record = {"mode": args.mode, **({"restore": restore} if restore else {})}
+    resumes = list(args.record.get("resumes", []))
+    if args.resume_changes:
+      for field, (old, new) in args.resume_changes.items():
+        print(f"resume: {field} {old} -> {new} (from the command line)")
+      resumes.append({"time": time.strftime("%Y-%m-%d %H:%M:%S"), "changed": {
+          f: list(v) for f, v in args.resume_changes.items()}})
+    if resumes:
+      record["resumes"] = resumes
+    with open(os.path.join(run_dir, "config.json"), "w") as f:  # what --resume reads back
+      json.dump({**config.to_dict(), **record}, f, indent=2)
   except (config_lib.ConfigError, TrainError, checkpoint_lib.CheckpointError) as e:
+    _remove_if_empty(created)
     print(f"error: {e}", file=sys.stderr)
     return 2
+  except OSError as e:
+    _remove_if_empty(created)
+    print(f"error: {e.strerror or e}: {e.filename or run_dir}", file=sys.stderr)
+    return 2
   print(json.dumps({**config.to_dict(), "mode": args.mode, "run_dir": run_dir}))
-  _enable_compilation_cache()
+  cli.silence_import_noise(import_mujoco=config.env in _mjx_envs())
+  cli.enable_compilation_cache()
   try:
     if args.mode == "pair":
-      if args.restore:
-        raise TrainError("--restore is for --mode tpo or ppo; pair mode makes its own checkpoint")
+      if args.resume and _progress(run_dir) == 0:
+        print("resume: no checkpoint yet; starting the run from the beginning with its saved "
+              "config")
       summary = run_pair(config, run_dir, progress=not args.no_progress)
       final = {k: {m: v.get(m) for m in ("train/return", "eval/return")}
                for k, v in summary.items() if isinstance(v, dict)}
       print(json.dumps(final))
     else:
       phases = ("ppo",) if args.mode == "ppo" else ("ppo", "tpo")
-      last = train(config, run_dir, phases, restore=args.restore, resume=args.resume,
-                   progress=not args.no_progress)
+      last = train(config, run_dir, phases, restore=restore, resume=args.resume,
+                   progress=not args.no_progress, record=record)
       print(json.dumps({k: last.get(k) for k in ("train/return", "eval/return")}))
   except KeyboardInterrupt:
-    print(f"interrupted: checkpoint saved; continue with --resume --name "
-          f"{os.path.basename(run_dir)}", file=sys.stderr)
+    print(f"interrupted {_checkpoint_note(run_dir, args.mode)}; continue with: "
+          f"{resume_command(run_dir)}", file=sys.stderr)
     return 130
   except (TrainError, checkpoint_lib.CheckpointError, config_lib.ConfigError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 1
+  except OSError as e:  # a full or read-only disk while writing metrics or events
+    print(f"error: {e.strerror or e}: {e.filename or run_dir}; "
+          f"{_checkpoint_note(run_dir, args.mode)}", file=sys.stderr)
+    return 1
+  print(_next_steps(run_dir, args.mode))
   return 0
+
+
+def _mjx_envs() -> tuple[str, ...]:
+  from tpo_jax import envs
+
+  return envs.MJX_ENVS
+
+
+def _remove_if_empty(path: str | None) -> None:
+  """Removes a run directory this command created, if it is still empty."""
+  if path and os.path.isdir(path) and not os.listdir(path):
+    os.rmdir(path)
 
 
 if __name__ == "__main__":
