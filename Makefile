@@ -6,9 +6,11 @@ BIN     := $(VENV)/bin
 comma   := ,
 EXTRAS  ?= dev
 STAMP   := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
-ENV     ?= ant
-PRESET  ?= paper
-MODE    ?= $(if $(RESTORE),tpo,pair)
+# Unset ENV/PRESET/MODE pass nothing, so train.py's defaults apply (ant, paper, pair; tpo with
+# RESTORE) and `make train NAME=<name> ARGS=--resume` takes them from the run's config.json.
+ENV     ?=
+PRESET  ?=
+MODE    ?= $(if $(RESTORE),tpo)
 ARGS    ?=
 PORT    ?= 6006
 SPEC    ?= experiments/table3.json
@@ -23,8 +25,9 @@ $(STAMP): pyproject.toml
 	@touch $@
 
 train: $(STAMP)
-	$(BIN)/python -m tpo_jax.train --env $(ENV) --preset $(PRESET) --mode $(MODE) \
-	  $(if $(RESTORE),--restore $(RESTORE)) $(if $(NAME),--name $(NAME)) $(ARGS)
+	$(BIN)/python -m tpo_jax.train $(if $(ENV),--env $(ENV)) $(if $(PRESET),--preset $(PRESET)) \
+	  $(if $(MODE),--mode $(MODE)) $(if $(RESTORE),--restore $(RESTORE)) \
+	  $(if $(NAME),--name $(NAME)) $(ARGS)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
@@ -50,13 +53,13 @@ report: $(STAMP)
 	$(BIN)/python -m tpo_jax.sweep report $(RESULTS)
 
 bench-ppo: $(STAMP)
-	$(BIN)/python benchmarks/bench_ppo.py --env $(ENV) $(ARGS)
+	$(BIN)/python benchmarks/bench_ppo.py --env $(or $(ENV),ant) $(ARGS)
 
 bench-search: $(STAMP)
-	$(BIN)/python benchmarks/bench_search.py --env $(ENV) $(ARGS)
+	$(BIN)/python benchmarks/bench_search.py --env $(or $(ENV),ant) $(ARGS)
 
 bench-scale: $(STAMP)
-	$(BIN)/python benchmarks/bench_scale.py --env $(ENV) $(ARGS)
+	$(BIN)/python benchmarks/bench_scale.py --env $(or $(ENV),ant) $(ARGS)
 
 clean:
 	rm -rf $(VENV) .cache .pytest_cache

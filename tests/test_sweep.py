@@ -49,12 +49,12 @@ def test_tiny_sweep_runs_every_point_and_reports(tiny):
     assert os.path.isfile(os.path.join(run.run_dir, "summary.json"))
   made = sorted(os.listdir(os.path.join(out, "report")))
   assert made == ["ablation.png", "curves_num_actions=2.png", "curves_num_actions=4.png",
-                  "report.json", "table3.md"]
+                  "final_returns.md", "report.json"]
   for name in made:
     if name.endswith(".png"):
       with open(os.path.join(out, "report", name), "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
-  table = open(os.path.join(out, "report", "table3.md")).read()
+  table = open(os.path.join(out, "report", "final_returns.md")).read()
   rows = [line for line in table.splitlines() if line.startswith("| point |")]
   assert [r.split(" | ")[1] for r in rows] == ["K=2", "K=4"] * 2  # Table 3, then the IQMs
   assert "Min Δ" in table and "P(TPO > PPO)" in table
@@ -71,7 +71,7 @@ def test_rerun_skips_finished_runs_and_report_regenerates(tiny):
   assert _mtimes(out, "final_metrics.json") == before
   shutil.rmtree(os.path.join(out, "report"))
   assert sweep.main(["report", out]) == 0
-  assert os.path.isfile(os.path.join(out, "report", "table3.md"))
+  assert os.path.isfile(os.path.join(out, "report", "final_returns.md"))
   assert _mtimes(out, "final_metrics.json") == before
 
 
@@ -242,7 +242,8 @@ def test_report_of_vmapped_and_resumed_runs(tmp_path):
   assert mean.seed == "0-2 (mean of 3)" and mean.finals == {"ppo": -4.0}
   assert np.isnan(mean.curves["ppo"][1][0])
   paths = report.write_report(str(tmp_path / "per_seed"))
-  assert sorted(os.path.basename(p) for p in paths) == ["curves.png", "report.json", "table3.md"]
+  assert sorted(os.path.basename(p) for p in paths) == ["curves.png", "final_returns.md",
+                                                            "report.json"]
   table = open(paths[1]).read()
   assert "| point | ours | 3 | -6.00 | -5.00 | -4.00 |" in table
 

@@ -18,6 +18,7 @@ import io
 import os
 import re
 import sys
+import textwrap
 import warnings
 
 from tpo_jax import config as config_lib
@@ -155,7 +156,9 @@ def add_config_flags(parser: argparse.ArgumentParser, skip: tuple[str, ...] = ()
     if field.name in skip:
       continue
     flags = [f"--{field.name}"] + (["--lr"] if field.name == "learning_rate" else [])
-    group.add_argument(*flags, dest=field.name, default=None, metavar="V",
+    kind = type(getattr(config_lib.BASE, field.name))
+    metavar = {bool: "BOOL", int: "INT", float: "FLOAT", tuple: "INTS"}.get(kind, "TEXT")
+    group.add_argument(*flags, dest=field.name, default=None, metavar=metavar,
                        help=field_help(field.name, comments))
 
 
@@ -166,7 +169,8 @@ def presets_text() -> str:
            "fast": "many envs for GPU throughput", "smoke": "a whole run in a minute on CPU"}
   for name, diff in config_lib.PRESETS.items():
     changes = ", ".join(f"{k}={_show(v)}" for k, v in diff.items()) or "no changes"
-    lines.append(f"  {name:<6} {notes.get(name, '')}: {changes}")
+    lines += textwrap.wrap(f"{name:<6} {notes.get(name, '')}: {changes}", width=94,
+                           initial_indent="  ", subsequent_indent="         ")
   return "\n".join(lines)
 
 

@@ -14,7 +14,8 @@ settings), the policy and value parameters, and the observation normaliser. A ru
 seeds is evaluated on its first seed, as `checkpoint.load_policy` does.
 
 Outputs: a table on stdout, and the same numbers (plus every episode's return and length) as JSON
-(--out, default <run>/eval-<step>.json). --render writes one episode (the first) as an HTML
+(--out, default <run>/eval-<step>.json, or eval-<step>-2.json and so on when that exists:
+an earlier evaluation is never overwritten). --render writes one episode (the first) as an HTML
 viewer that needs no network and no GL; --video as a GIF or MP4 rendered by MuJoCo, which needs
 an offscreen GL context (render.py says which).
 
@@ -36,6 +37,7 @@ from collections.abc import Callable
 from typing import Any
 
 from tpo_jax import checkpoint as checkpoint_lib
+from tpo_jax import cli
 from tpo_jax import config as config_lib
 from tpo_jax import render as render_lib
 
@@ -249,10 +251,7 @@ def evaluate_actor(env, act_fn: ActFn, key, num_episodes: int, batch_size: int,
 # Command line. Python below only parses, loads, prints and writes files.
 
 
-class _Parser(argparse.ArgumentParser):
-  def error(self, message):  # one line, not argparse's usage block
-    raise config_lib.ConfigError(f"{message} (see --help)")
-
+_Parser = cli.Parser  # one-line errors; negative numbers parse as values
 
 def _positive(text: str) -> int:
   value = int(text)
@@ -269,7 +268,9 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("checkpoint", help="a run folder, its checkpoints/ folder, or one step's folder")
   p.add_argument("--episodes", type=_positive, default=10, help="episodes per actor (default 10)")
   p.add_argument("--mode", choices=MODES, default="both", help="which actors (default both)")
-  p.add_argument("--out", default=None, help="results JSON (default <run>/eval-<step>.json)")
+  p.add_argument("--out", default=None,
+                 help="results JSON (default <run>/eval-<step>.json; -2, -3, ... when it exists: "
+                      "never overwritten)")
   p.add_argument("--render", default=None, metavar="OUT.html",
                  help="write the first episode as an HTML viewer (no network, no GL)")
   p.add_argument("--video", default=None, metavar="OUT.gif|OUT.mp4",
@@ -302,13 +303,15 @@ def _video_size(text: str) -> tuple[int, int]:
   return width, height
 
 
-def _enable_compilation_cache() -> None:
-  # The same cache as training (train.py), so evaluating a run again skips the compile.
-  import jax
-
-  cache = os.environ.get("TPO_JAX_CACHE", os.path.join(os.getcwd(), ".cache", "jax"))
-  jax.config.update("jax_compilation_cache_dir", cache)
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+def default_out(run_dir: str, step: int) -> str:
+  """`<run>/eval-<step>.json`, or `eval-<step>-<n>.json` with the next free n: an evaluation
+  never overwrites an earlier one."""
+  path = os.path.join(run_dir, f"eval-{step}.json")
+  n = 2
+  while os.path.exists(path):
+    path = os.path.join(run_dir, f"eval-{step}-{n}.json")
+    n += 1
+  return path
 
 
 def _table(results: dict, header: str) -> str:
@@ -337,6 +340,7 @@ def main(argv: list[str] | None = None) -> int:
     failed_pictures.append(message)
     print(f"error: {message}", file=sys.stderr)
 
+  cli.silence_import_noise()
   # ---- checks that need no compile: a bad checkpoint or flag stops here with exit code 2 ----
   try:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
@@ -363,13 +367,14 @@ def main(argv: list[str] | None = None) -> int:
       picture_failed(f"--video {args.video}", e)
       args.video = None
 
-  _enable_compilation_cache()
+  cli.enable_compilation_cache()
   import jax
 
   from tpo_jax import envs
 
   try:
     agent = load_agent(os.path.join(directory, str(step)))
+    cli.silence_import_noise(import_mujoco=agent.config.env in envs.MJX_ENVS)
     episode_length = args.episode_length or agent.config.episode_length
     env = envs.load(agent.config.env, episode_length)
     _check_env(agent, env)
@@ -420,7 +425,7 @@ def main(argv: list[str] | None = None) -> int:
                             "length": result["lengths"][0]}
     del result["frames"]
     report[actor] = result
-  out = args.out or os.path.join(os.path.dirname(directory), f"eval-{step}.json")
+  out = args.out or default_out(os.path.dirname(directory), step)
   print(_table(report, f"{env.name}, step {step}, {args.episodes} episodes, seed {args.seed}"))
   _write_json(out, report)
 

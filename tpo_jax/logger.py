@@ -17,7 +17,11 @@ def _scalar(value: Any) -> float:
 
 
 class MetricsWriter:
-  """Appends one row per call to `metrics.jsonl` and `metrics.csv`, and to TensorBoard."""
+  """Appends one row per call to `metrics.jsonl` and `metrics.csv`, and to TensorBoard.
+
+  The CSV holds every column any row has: a column first seen later (the eval/* ones) widens the
+  header, and earlier rows read as empty there.
+  """
 
   def __init__(self, run_dir: str, tensorboard: bool = True, keep_until: int | None = None):
     """`keep_until`: drop earlier rows past this env step (a resumed run logs them again)."""
@@ -41,13 +45,15 @@ class MetricsWriter:
                                   for k, v in row.items()}) + "\n")
     self._jsonl.flush()
     if self._csv_fields is None:
-      self._csv_fields = list(row)
-      new = not os.path.exists(self._csv_path) or os.path.getsize(self._csv_path) == 0
+      self._csv_fields = _csv_header(self._csv_path)
       self._csv = open(self._csv_path, "a", newline="")
-      self._csv_writer = csv.DictWriter(self._csv, self._csv_fields, extrasaction="ignore")
-      if new:
-        self._csv_writer.writeheader()
-    self._csv_writer.writerow(row)
+    added = [k for k in row if k not in self._csv_fields]
+    if added:  # a column first seen now (eval/*, a phase's metrics): rewrite with all columns
+      self._csv.close()
+      self._csv_fields += added
+      _rewrite_csv(self._csv_path, self._csv_fields)
+      self._csv = open(self._csv_path, "a", newline="")
+    csv.DictWriter(self._csv, self._csv_fields).writerow(row)
     self._csv.flush()
     if self._tb is not None:
       for k, v in row.items():
@@ -61,6 +67,27 @@ class MetricsWriter:
       self._csv.close()
     if self._tb is not None:
       self._tb.close()
+
+
+def _csv_header(path: str) -> list[str]:
+  if not os.path.exists(path) or os.path.getsize(path) == 0:
+    return []
+  with open(path, newline="") as f:
+    return list(next(csv.reader(f), []))
+
+
+def _rewrite_csv(path: str, fields: list[str]) -> None:
+  """Rewrites a CSV under a wider header (earlier rows get empty cells for the new columns)."""
+  rows = []
+  if os.path.exists(path) and os.path.getsize(path) > 0:
+    with open(path, newline="") as f:
+      rows = list(csv.DictReader(f))
+  tmp = path + ".tmp"
+  with open(tmp, "w", newline="") as f:
+    writer = csv.DictWriter(f, fields)
+    writer.writeheader()
+    writer.writerows(rows)
+  os.replace(tmp, path)
 
 
 def _truncate(jsonl_path: str, csv_path: str, keep_until: int) -> None:

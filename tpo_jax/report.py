@@ -13,7 +13,9 @@ final_metrics.json beside it) and writes into `<results>/report/`:
                          per grid point, PPO (pair mode) as a grey reference.
   table3.md              Table 3's layout (min, avg, max over seeds of the final return, PPO, TPO
                          and Δ) beside the paper's numbers, then aggregate statistics: IQM with
-                         stratified-bootstrap 95% CIs and the probability of improvement.
+                         stratified-bootstrap 95% CIs and the probability of improvement. Named
+                         so only for Table 3 itself (pair mode, no axes); an ablation's or a
+                         single-algorithm sweep's is `final_returns.md`.
   report.json            the same numbers, for scripts.
 
 A run still in progress shows in the curves; only finished runs count in the tables.
@@ -474,6 +476,12 @@ def aggregates(results: list[Result], envs: list[str]) -> tuple[list[str], dict]
 # The report.
 
 
+def table_name(results: list[Result]) -> str:
+  """`table3.md` for Table 3 itself (PPO vs TPO, pair mode, no axes), else `final_returns.md`."""
+  is_table3 = len(_labels(results)) == 1 and all(r.mode == "pair" for r in results)
+  return "table3.md" if is_table3 else "final_returns.md"
+
+
 def write_report(results_dir: str) -> list[str]:
   """Writes every figure and table of a sweep into <results_dir>/report/; returns the paths."""
   results = load_results(results_dir)
@@ -511,7 +519,7 @@ def write_report(results_dir: str) -> list[str]:
          f"CIs: percentile stratified bootstrap, {BOOTSTRAP_REPS} resamples of the seeds."
          + (" P(TPO > PPO): the chance that a TPO seed beats a PPO seed (ties count half)."
             if both else ""), "", *agg_lines, ""]
-  path = os.path.join(out, "table3.md")
+  path = os.path.join(out, table_name(results))
   with open(path, "w") as f:
     f.write("\n".join(doc))
   paths.append(path)

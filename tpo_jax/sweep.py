@@ -36,6 +36,7 @@ import time
 from typing import Any
 
 from tpo_jax import checkpoint as checkpoint_lib
+from tpo_jax import cli
 from tpo_jax import config as config_lib
 from tpo_jax import envs as envs_lib
 from tpo_jax import report as report_lib
@@ -487,9 +488,7 @@ def run_sweep(spec: Spec, out: str, dry_run: bool = False, progress: bool = Fals
 # Command line.
 
 
-class _Parser(argparse.ArgumentParser):
-  def error(self, message):  # one line, not argparse's usage block
-    raise config_lib.ConfigError(f"{message} (see --help)")
+_Parser = cli.Parser  # one-line errors; negative numbers parse as values
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -512,16 +511,8 @@ def build_parser() -> argparse.ArgumentParser:
   return p
 
 
-def _enable_compilation_cache() -> None:
-  import jax
-
-  if not jax.config.jax_compilation_cache_dir:
-    cache = os.environ.get("TPO_JAX_CACHE", os.path.join(os.getcwd(), ".cache", "jax"))
-    jax.config.update("jax_compilation_cache_dir", cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
-
-
 def main(argv: list[str] | None = None) -> int:
+  cli.silence_import_noise()
   try:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     if args.command == "report":
@@ -532,7 +523,8 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or os.path.join("experiments", "results",
                                    spec.name + ("-small" if spec.small else ""))
     if not args.dry_run:
-      _enable_compilation_cache()
+      cli.enable_compilation_cache()
+      cli.silence_import_noise(import_mujoco=any(e in envs_lib.MJX_ENVS for e in spec.envs))
     progress = sys.stdout.isatty() and not args.no_progress
     results = run_sweep(spec, out, dry_run=args.dry_run, progress=progress,
                         report=not args.no_report)

@@ -63,15 +63,19 @@ examples:
   python -m tpo_jax.train --resume --name try --total_steps 1e6   # extend it
   python -m tpo_jax.train --env hopper --mode tpo --restore runs/<run>/ppo/checkpoints/976
 
-A resumed run takes every setting from its own config.json; only {resumable} may change.
-Negative values parse in both forms: --learning_rate -1e-3 and --learning_rate=-1e-3.
+A resumed run takes every setting from its own config.json; only these may change:
+{resumable}. Negative values parse in both forms: --learning_rate -1e-3 and --learning_rate=-1e-3.
 """
 
 
 def build_parser() -> argparse.ArgumentParser:
   from tpo_jax import envs
 
-  p = cli.Parser(prog="python -m tpo_jax.train", description=__doc__.split("\n")[0],
+  p = cli.Parser(prog="python -m tpo_jax.train",
+                 usage="%(prog)s [--env ENV] [--preset PRESET] [--mode MODE] [--name NAME] "
+                       "[--resume] [--FIELD VALUE ...]",
+                 description="Trains PPO, then TPO (tree search policy optimisation), on one "
+                             "task. Every config field is a flag.",
                  formatter_class=argparse.RawDescriptionHelpFormatter,
                  epilog=_EPILOG.format(presets=cli.presets_text(), resumable=", ".join(RESUMABLE)))
   p.add_argument("--env", default=None, metavar="ENV",
