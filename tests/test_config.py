@@ -1,5 +1,6 @@
 """Config resolution and the one-line errors for bad input (before anything compiles)."""
 
+import dataclasses
 import json
 
 import pytest
@@ -36,6 +37,18 @@ def test_env_diff_and_overrides():
     (["--frobnicate", "1"], "unrecognized arguments: --frobnicate 1"),
     (["--mode", "both"], "unknown mode 'both'"),
     (["--prior", "flat"], "prior must be one of density, uniform"),
+    # Search settings are checked in every mode, before anything is built.
+    (["--mode", "ppo", "--c_puct", "-1"], "c_puct must be >= 0"),
+    (["--mode", "ppo", "--temperature", "-1"], "temperature must be >= 0"),
+    (["--temperature_mode", "softmax", "--temperature", "0"], "temperature must be > 0"),
+    (["--mode", "ppo", "--virtual_loss", "-5"], "virtual_loss must be >= 0"),
+    (["--max_grad_norm", "-1"], "max_grad_norm must be positive"),
+    (["--clip_eps", "-0.2"], "clip_eps (PPO's epsilon) must be positive"),
+    (["--value_coef", "-1"], "value_coef (c1) must be >= 0"),
+    (["--sigma_coef", "-1"], "sigma_coef (c2) must be >= 0"),
+    (["--init_std", "0"], "init_std must be positive"),
+    (["--learning_rate", "inf"], "learning_rate must be a finite number"),
+    (["--name", "a/../../b"], "--name 'a/../../b': use letters"),
 ])
 def test_bad_input_is_one_clear_line(argv, words):
   with pytest.raises(config.ConfigError) as e:
@@ -57,3 +70,62 @@ def test_main_exits_nonzero_with_one_line(capsys):
   assert train_cli.main(["--env", "nope"]) == 2
   err = capsys.readouterr().err.strip()
   assert err.startswith("error: unknown env 'nope'") and "\n" not in err
+
+
+# Fields where a negative value means something (none today). A new numeric field must either be
+# range-checked in config.validate or be listed here.
+NEGATIVE_ALLOWED: tuple[str, ...] = ()
+
+
+def test_every_numeric_field_is_range_checked():
+  unchecked = []
+  for field in dataclasses.fields(config.Config):
+    value = getattr(config.BASE, field.name)
+    if isinstance(value, bool) or not isinstance(value, (int, float, tuple)):
+      continue
+    if field.name in NEGATIVE_ALLOWED:
+      continue
+    bad = (-1,) if isinstance(value, tuple) else -1
+    try:
+      config.make("point", overrides={field.name: bad})
+    except config.ConfigError:
+      continue
+    unchecked.append(field.name)
+  assert unchecked == []
+
+
+@pytest.mark.parametrize("argv", [["--learning_rate", "-1e-3"], ["--learning_rate=-1e-3"],
+                                  ["--lr", "-1e-3"], ["--lr=-1e-3"], ["--learning_r", "-1e-3"]])
+def test_negative_numbers_parse_in_both_forms(argv):
+  with pytest.raises(config.ConfigError, match="learning_rate must be positive, got -0.001"):
+    train_cli.parse(["--env", "point", *argv])
+  _, c = train_cli.parse(["--env", "point", "--lr", "1e-3"])
+  assert c.learning_rate == 1e-3
+
+
+def test_help_gives_each_flag_its_meaning_and_shows_presets_envs_and_modes():
+  parser = train_cli.build_parser()
+  fields = {f.name for f in dataclasses.fields(config.Config)} - {"env", "preset"}
+  helps = {a.dest: a.help for a in parser._actions if a.dest in fields}
+  assert set(helps) == fields
+  for name, text in helps.items():
+    assert not text.startswith("(default"), name  # a meaning before the default
+  assert "smoke: 8" in helps["num_envs"] and "fast: 2048" in helps["num_envs"]
+  assert ">= 0" in helps["c_puct"] and "must divide" in helps["minibatch_size"]
+  flat = " ".join(parser.format_help().split())
+  for words in ("smoke a whole run in a minute on CPU", "fast many envs for GPU throughput",
+                "ant, halfcheetah, hopper, humanoid, swimmer, walker2d, point",
+                "pair PPO for the whole budget", "only these may change: total_steps"):
+    assert words in flat, words
+
+
+def test_config_file_and_env_flag_must_agree(tmp_path):
+  path = tmp_path / "c.json"
+  path.write_text(json.dumps({"env": "point", "num_envs": 8}))
+  with pytest.raises(config.ConfigError, match="sets env 'point' and the command line --env "
+                                               "'ant'; give it once"):
+    train_cli.parse(["--config", str(path), "--env", "ant"])
+  _, c = train_cli.parse(["--config", str(path)])
+  assert (c.env, c.num_envs, c.episode_length) == ("point", 8, 50)  # point's own diff applies
+  _, c = train_cli.parse(["--config", str(path), "--env", "point", "--num_envs", "16"])
+  assert c.num_envs == 16  # the command line overrides the file

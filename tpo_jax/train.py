@@ -210,13 +210,14 @@ def resume_config(args: argparse.Namespace, overrides: dict) -> tuple[config_lib
     raise TrainError(f"--resume: {run_dir}/config.json is not usable: {e}") from None
   conflicts = [f"mode ({record['mode']} there, {args.mode} here)"] if (
       args.mode is not None and args.mode != record["mode"]) else []
-  overrides = {**overrides, "run_dir": saved.run_dir}  # where the run is found is no setting
+  # Where the run is found now is no setting of it (a moved or copied run keeps its own folder).
+  overrides = {**overrides, "run_dir": root}
   try:
     config = config_lib.with_overrides(saved, overrides, "the command line")
   except config_lib.ConfigError as e:
     raise config_lib.ConfigError(f"--resume: {e}") from None
   changes = {f: (getattr(saved, f), getattr(config, f)) for f in sorted(fields)
-             if getattr(saved, f) != getattr(config, f)}
+             if f != "run_dir" and getattr(saved, f) != getattr(config, f)}
   conflicts += [f"{f} ({old!r} there, {new!r} here)" for f, (old, new) in changes.items()
                 if f not in RESUMABLE]
   if conflicts:
