@@ -208,6 +208,7 @@ def test_nonfinite_stop_says_what_is_really_kept(tmp_path, monkeypatch):
   c = config_lib.make("point", "smoke", {"num_envs": 8, "unroll_length": 8, "num_evals": 0,
                                          "minibatch_size": 32, "checkpoint_every": 100,
                                          "total_steps": 2 * IT, "run_dir": str(tmp_path)})
+  os.makedirs(tmp_path / "r")
   with pytest.raises(train.NonFiniteError, match="no checkpoint was saved before it"):
     train.train(c, str(tmp_path / "r"), ("ppo",), progress=False)
 
@@ -256,6 +257,7 @@ def test_a_full_disk_during_a_save_keeps_the_previous_step(tmp_path, monkeypatch
   c = config_lib.make("point", "smoke", {"num_envs": 8, "unroll_length": 8, "num_evals": 0,
                                          "minibatch_size": 32, "checkpoint_every": 1,
                                          "run_dir": str(tmp_path)})
+  os.makedirs(tmp_path / "r")
   with pytest.raises(checkpoint.CheckpointError) as e:
     train.train(c, str(tmp_path / "r"), ("ppo",), progress=False)
   assert "could not save checkpoint 2" in str(e.value)
@@ -289,6 +291,7 @@ def test_the_progress_bar_shows_sps_once_known(tmp_path, capsys):
   c = config_lib.make("point", "smoke", {"num_envs": 8, "unroll_length": 8, "num_evals": 0,
                                          "minibatch_size": 32, "total_steps": 2 * IT,
                                          "checkpoint_every": 100, "run_dir": str(tmp_path)})
+  os.makedirs(tmp_path / "r")
   train.train(c, str(tmp_path / "r"), ("ppo",), progress=True)
   out = capsys.readouterr().out
   assert "sps=0 " not in out and "sps=…" in out
