@@ -149,7 +149,7 @@ def test_damage_is_reported_in_one_line_without_reading_the_arrays(run):
   rel = _truncate_an_array_file(step)
   with pytest.raises(checkpoint.CheckpointError) as e:
     checkpoint.read_meta(str(step))
-  assert f"checkpoint {step} is damaged: {rel} is" in str(e.value) and "\n" not in str(e.value)
+  assert f"checkpoint {step} is corrupt: {rel} is" in str(e.value) and "\n" not in str(e.value)
 
 
 def test_resume_falls_back_to_the_newest_intact_checkpoint(run, capsys):
@@ -158,7 +158,7 @@ def test_resume_falls_back_to_the_newest_intact_checkpoint(run, capsys):
   rc, out, err = _main(capsys, "--resume", "--name", "r", "--run_dir", str(root),
                        "--no-progress")
   assert rc == 0, err
-  assert "is damaged" in out and "falling back to checkpoint 2" in out
+  assert "is corrupt" in out and "falling back to checkpoint 2" in out
   assert "Event loop is closed" not in err
   assert os.path.isdir(run_dir / "damaged_checkpoints" / "3")  # set aside, not deleted
   assert checkpoint.latest_complete(str(run_dir / "checkpoints")) == 3  # iteration 3 again
@@ -170,7 +170,7 @@ def test_restore_from_a_damaged_checkpoint_is_refused_before_anything(run, tmp_p
   _truncate_an_array_file(run_dir / "checkpoints" / "3")
   rc, _, err = _main(capsys, *SMALL, "--mode", "tpo", "--restore", str(run_dir), "--run_dir",
                      str(tmp_path / "new"), "--name", "x")
-  assert rc == 2 and "is damaged" in err and err.count("\n") == 1
+  assert rc == 2 and "is corrupt" in err and err.count("\n") == 1
   assert not os.path.exists(tmp_path / "new")
 
 

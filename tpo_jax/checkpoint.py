@@ -182,18 +182,18 @@ def verify(step_dir: str) -> None:
     with open(path) as f:
       saved = json.load(f)["files"]
   except (OSError, ValueError, KeyError, TypeError):
-    raise CheckpointError(f"checkpoint {step_dir} is damaged: its {MANIFEST} does not "
+    raise CheckpointError(f"checkpoint {step_dir} is corrupt: its {MANIFEST} does not "
                           f"parse") from None
   found = _files(step_dir)
   for rel, want in sorted(saved.items()):
     if rel not in found:
-      raise CheckpointError(f"checkpoint {step_dir} is damaged: {rel} is missing")
+      raise CheckpointError(f"checkpoint {step_dir} is corrupt: {rel} is missing")
     size, crc = found[rel]
     if size != want.get("size"):
-      raise CheckpointError(f"checkpoint {step_dir} is damaged: {rel} is {size} bytes, saved "
+      raise CheckpointError(f"checkpoint {step_dir} is corrupt: {rel} is {size} bytes, saved "
                             f"as {want.get('size')}")
     if crc != want.get("crc32"):
-      raise CheckpointError(f"checkpoint {step_dir} is damaged: {rel} does not match its "
+      raise CheckpointError(f"checkpoint {step_dir} is corrupt: {rel} does not match its "
                             f"saved checksum")
 
 

@@ -262,8 +262,8 @@ def prepare_run_dir(config: config_lib.Config, name: str | None, resume: bool,
   run_dir = run_dir_for(config, name)
   exists = os.path.isdir(run_dir) and os.listdir(run_dir)
   if exists and not resume:
-    raise TrainError(f"run directory {run_dir} already exists; continue it with "
-                     f"{resume_command(run_dir)}, or pick another --name")
+    raise TrainError(f"run directory {run_dir} already exists; continue it with --resume: "
+                     f"{resume_command(run_dir)}; or pick another --name")
   if resume and not exists:
     raise TrainError(f"--resume: run directory {run_dir} does not exist")
   if create:
@@ -318,7 +318,7 @@ def _resume_source(ckpt_dir: str, restore: str | None) -> str | None:
   step, damaged = checkpoint_lib.newest_intact(ckpt_dir)
   if damaged and step is None:
     raise TrainError(
-        f"--resume: every checkpoint in {ckpt_dir} is damaged ({damaged[0][1]}); nothing was "
+        f"--resume: every checkpoint in {ckpt_dir} is corrupt ({damaged[0][1]}); nothing was "
         f"changed; to start this run again from the beginning, move {ckpt_dir} away and resume")
   for bad, why in damaged:
     where = checkpoint_lib.set_aside(ckpt_dir, bad)
