@@ -18,8 +18,11 @@ previous one.
 
 from __future__ import annotations
 
+import gc
 import json
+import logging
 import os
+import re
 import shutil
 import zlib
 from typing import Any
@@ -109,6 +112,12 @@ class Checkpointer:
     meta = {**meta, "format_version": FORMAT_VERSION, "step": int(step)}
     state = jax.tree.map(_fill_empty, state)
     step_dir = os.path.join(self.directory, str(int(step)))
+    # A failing save makes orbax log each failed write (absl) and asyncio each failed task: the
+    # CheckpointError below says it once instead.
+    quiet = [logging.getLogger(name) for name in ("absl", "asyncio")]
+    levels = [logger.level for logger in quiet]
+    for logger in quiet:
+      logger.setLevel(logging.CRITICAL)
     try:
       self._manager.save(
           int(step),
@@ -118,6 +127,7 @@ class Checkpointer:
       self._manager.wait_until_finished()
       write_manifest(step_dir)
     except Exception as e:  # orbax and tensorstore raise many kinds; OSError for a full disk
+      gc.collect()  # the failed tasks report now, while their loggers are quiet
       _clean_temporaries(self.directory)
       if os.path.isdir(step_dir):
         shutil.rmtree(step_dir, ignore_errors=True)
@@ -126,6 +136,9 @@ class Checkpointer:
           f"could not save checkpoint {step} in {self.directory} ({_reason(e)}); "
           + (f"checkpoint {kept} is kept" if kept is not None else "no earlier checkpoint exists")
       ) from None
+    finally:
+      for logger, level in zip(quiet, levels, strict=True):
+        logger.setLevel(level)
 
   def close(self) -> None:
     self._manager.close()
@@ -137,6 +150,9 @@ def _reason(e: BaseException) -> str:
     e = e.__cause__
   if isinstance(e, OSError) and e.strerror:
     return e.strerror
+  code = re.search(r"os_error_code='(\d+)'", str(e))  # tensorstore's wording of an OSError
+  if code:
+    return os.strerror(int(code.group(1)))
   text = str(e).strip().splitlines()
   return type(e).__name__ + (f": {text[0][:200]}" if text else "")
 
