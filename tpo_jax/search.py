@@ -64,6 +64,7 @@ class SearchConfig:
   temperature_mode: str = "threshold"  # how the played action is chosen from the visits
   q_transform: str = "none"  # "none": raw Q in PUCT (paper); "minmax": the tree's [0, 1] (MuZero)
   sigma_target: str = "visits"  # definition of sigma_TS (tree.root_statistics)
+  clip_targets: bool = False  # mu_TS of the played (clipped to [-1, 1]) actions
 
   def __post_init__(self):
     def check(ok, message):
@@ -369,7 +370,8 @@ def search(
   index, q = _decide(tree, root.time, key_decide, config)
   visits = tree.children_visits[:, Tree.ROOT_INDEX]
   weights = visits / jnp.maximum(jnp.sum(visits, axis=-1, keepdims=True), 1)
-  mean, std = tree_lib.root_statistics(tree, config.sigma_target)
+  clip = 1.0 if config.clip_targets else None
+  mean, std = tree_lib.root_statistics(tree, config.sigma_target, clip)
   if config.sigma_target == "policy":  # sigma_TS := the std of the policy that searched
     std = policy_fn(root.obs)[1]
   actions = tree.children_actions[:, Tree.ROOT_INDEX]  # [B, K, A]

@@ -122,6 +122,7 @@ def search_config(config: config_lib.Config):
       temperature_mode=config.temperature_mode,
       q_transform=config.q_transform,
       sigma_target=config.sigma_target,
+      clip_targets=config.clip_targets,
   )
 
 

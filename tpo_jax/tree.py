@@ -354,10 +354,16 @@ def set_edges(tree: Tree, node, action, reward, discount, value, done, apply) ->
 SIGMA_TARGETS = ("visits", "smoothed", "unbiased", "policy")
 
 
-def root_statistics(tree: Tree, sigma_target: str = "visits") -> tuple[jax.Array, jax.Array]:
+def root_statistics(
+    tree: Tree, sigma_target: str = "visits", clip: float | None = None
+) -> tuple[jax.Array, jax.Array]:
   """Eq. (3) and the spread target, over the root's children ([..., A] each).
 
     mu_TS = sum_k w_k a_k,  w_k = N_k / N,  N = sum_k N_k
+
+  With `clip`, a_k is the action the env played, clip(a_k, -clip, clip): a mean of samples
+  beyond the box's edge (all equally good there) would otherwise pull the policy's mean out of
+  the box, where no return reaches it.
 
   sigma_TS, by `sigma_target` (docs/fidelity.md measures them):
     "visits"    sqrt(sum_k w_k (a_k - mu_TS)^2): the visit-weighted (population) std, the
@@ -373,6 +379,8 @@ def root_statistics(tree: Tree, sigma_target: str = "visits") -> tuple[jax.Array
   visits = tree.children_visits[..., Tree.ROOT_INDEX, :].astype(jnp.float32)
   weights = visits / jnp.maximum(jnp.sum(visits, axis=-1, keepdims=True), 1.0)
   actions = tree.children_actions[..., Tree.ROOT_INDEX, :, :]
+  if clip is not None:
+    actions = jnp.clip(actions, -clip, clip)
   mean = jnp.sum(weights[..., None] * actions, axis=-2)
   if sigma_target == "smoothed":
     weights = (visits + 1.0) / jnp.sum(visits + 1.0, axis=-1, keepdims=True)
