@@ -189,9 +189,15 @@ def _expand_all(policy_fn, value_fn, step_fn, states: EnvState, noise, config: S
 
 
 def _gather(tree_of_arrays, *indices):
-  """x[b, i_bp, ...] for every leaf: indices [B, P] -> leaves [B, P, ...]."""
-  rows = jnp.arange(indices[0].shape[0])[:, None]
-  return jax.tree.map(lambda x: x[(rows,) + indices], tree_of_arrays)
+  """x[b, i_bp, ...] for every leaf: indices [B, P] (or [B]) -> leaves [B, P, ...] (or [B, ...]).
+
+  Batched over b (vmap), so the gather has b as a batch dimension: with the env batch split over
+  devices (parallel.py) each device reads its own envs' rows and nothing moves. Indexing with an
+  `arange(B)` row index instead makes XLA all-gather the indices and all-reduce the gathered
+  values (env states included) in every simulation round (tests/test_parallel.py counts them).
+  """
+  take = lambda x, *index: x[index]
+  return jax.tree.map(lambda x: jax.vmap(take)(x, *indices), tree_of_arrays)
 
 
 def _write_block(buffer, block, start):
@@ -357,9 +363,8 @@ def search(
   weights = visits / jnp.maximum(jnp.sum(visits, axis=-1, keepdims=True), 1)
   mean, std = tree_lib.root_statistics(tree)
   actions = tree.children_actions[:, Tree.ROOT_INDEX]  # [B, K, A]
-  batch = jnp.arange(actions.shape[0])
   output = SearchOutput(
-      action=actions[batch, index],
+      action=_gather(actions, index),
       action_index=index.astype(jnp.int32),
       mean=mean,
       std=std,

@@ -265,18 +265,18 @@ def add_nodes(tree: Tree, first, parent, action, raw_value, expansion: Expansion
     v = jnp.where(mask, v, fill).astype(x.dtype)
     return jax.lax.dynamic_update_slice_in_dim(x, v, first, axis=1)
 
-  rows = jnp.arange(parent.shape[0])[:, None]
   index = first + jnp.arange(parent.shape[1], dtype=jnp.int32)[None]
   target = jnp.where(create & (parent != Tree.NO_PARENT), parent, num_nodes)  # else: dropped
+  # Batched over trees (vmap), so each device scatters into its own envs' trees (see set_edges).
+  link = jax.vmap(lambda x, t, a, i: x.at[t, a].set(i, mode="drop"))
   return tree.replace(
       node_visits=put(tree.node_visits, jnp.ones_like(parent), 0),
       node_raw_values=put(tree.node_raw_values, raw_value, 0.0),
       node_value_sums=put(tree.node_value_sums, raw_value, 0.0),
       parents=put(tree.parents, parent, Tree.NO_PARENT),
       action_from_parent=put(tree.action_from_parent, action, 0),
-      children_index=tree.children_index.at[rows, target, action].set(
-          jnp.broadcast_to(index, parent.shape), mode="drop"
-      ),
+      children_index=link(tree.children_index, target, action,
+                          jnp.broadcast_to(index, parent.shape)),
       children_actions=put(tree.children_actions, expansion.actions, 0.0),
       children_priors=put(tree.children_priors, expansion.priors, 0.0),
       children_rewards=put(tree.children_rewards, expansion.rewards, 0.0),
@@ -291,11 +291,14 @@ def set_edges(tree: Tree, node, action, reward, discount, value, done, apply) ->
 
   The edges of one round are distinct wherever `apply` holds; the others are dropped.
   """
-  rows = jnp.arange(node.shape[0])[:, None]
-  index = (rows, jnp.where(apply, node, tree.num_nodes), action)
+  target = jnp.where(apply, node, tree.num_nodes)  # else: dropped
 
+  # A scatter batched over trees (vmap), not one indexed by an `arange(B)` row: with the env
+  # batch split over devices (parallel.py), XLA then keeps each tree's scatter on its device
+  # instead of all-gathering the indices.
   def put(x, v):
-    return x.at[index].set(v.astype(x.dtype), mode="drop")
+    one = lambda x, t, a, v: x.at[t, a].set(v, mode="drop")
+    return jax.vmap(one)(x, target, action, v.astype(x.dtype))
 
   return tree.replace(
       children_rewards=put(tree.children_rewards, reward),
