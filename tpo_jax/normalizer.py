@@ -34,10 +34,12 @@ def init(observation_size: int) -> RunningStats:
 
 def update(stats: RunningStats, obs: jax.Array) -> RunningStats:
   """Merges a batch `obs` [..., O] into `stats`."""
-  batch = obs.reshape(-1, obs.shape[-1])
-  n = jnp.asarray(batch.shape[0], jnp.float32)
-  batch_mean = jnp.mean(batch, axis=0)
-  batch_m2 = jnp.sum(jnp.square(batch - batch_mean), axis=0)
+  # Reduced over the leading axes in place, not reshaped to [N, O] first: with the env axis split
+  # over devices (parallel.py) that reshape would all-gather the batch; this is an all-reduce.
+  axes = tuple(range(obs.ndim - 1))
+  n = jnp.asarray(obs.size // obs.shape[-1], jnp.float32)
+  batch_mean = jnp.mean(obs, axis=axes)
+  batch_m2 = jnp.sum(jnp.square(obs - batch_mean), axis=axes)
   total = stats.count + n
   delta = batch_mean - stats.mean
   mean = stats.mean + delta * n / total

@@ -20,6 +20,7 @@ pure-PPO run then never compiles the search).
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -100,9 +101,28 @@ def _global_norm(tree) -> jax.Array:
 
 
 def _sgd(loss_fn, optimizer, params, opt_state, data, key, num_epochs, minibatch_size):
-  """num_epochs passes over `data` (leaves [N, ...]) in shuffled minibatches of minibatch_size."""
-  num_samples = jax.tree.leaves(data)[0].shape[0]
-  num_minibatches = num_samples // minibatch_size
+  """num_epochs passes over `data` in shuffled minibatches of minibatch_size samples.
+
+  `data` keeps the env axis: leaves [N, B, ...], N samples of each of B envs. Minibatches are
+  dealt per env, so that with the env batch split over devices (parallel.py) no sample ever
+  leaves its device: each epoch shuffles every env's N samples on its own, the B envs fall into
+  B / C fixed groups of C = gcd(B, minibatch_size) envs (env e in group e mod (B / C)), and a
+  minibatch is the next K = minibatch_size / C samples of every env of one group (K divides N
+  because minibatch_size divides N·B); the minibatches of an epoch run in random order. With
+  minibatch_size a multiple of B (every preset), a minibatch holds K samples of every env.
+  Each device then computes the gradient of its envs' share of a minibatch and XLA all-reduces
+  the gradients, one all-reduce per Adam step, instead of gathering the batch; D devices split a
+  minibatch evenly when D divides C. The result does not depend on the device count (the same
+  samples in the same minibatches), up to float summation order.
+  """
+  num_samples, num_envs = jax.tree.leaves(data)[0].shape[:2]
+  envs_per_minibatch = math.gcd(num_envs, minibatch_size)  # C
+  per_env = minibatch_size // envs_per_minibatch  # K
+  groups = num_envs // envs_per_minibatch
+  if num_samples % per_env:
+    raise ValueError(f"_sgd: minibatch_size {minibatch_size} must divide the {num_samples} x "
+                     f"{num_envs} samples")
+  num_minibatches = groups * (num_samples // per_env)
 
   def one_minibatch(carry, minibatch):
     params, opt_state = carry
@@ -111,12 +131,25 @@ def _sgd(loss_fn, optimizer, params, opt_state, data, key, num_epochs, minibatch
     updates, opt_state = optimizer.update(grads, opt_state, params)
     return (optax.apply_updates(params, updates), opt_state), metrics
 
+  def deal(x, order):
+    """[N, B, ...] -> [num_minibatches, minibatch_size, ...], every env's samples in `order`."""
+    x = jax.vmap(lambda column, o: column[o], in_axes=1, out_axes=1)(x, order)
+    # [N/K, K, C, groups, ...] -> [groups, N/K, C, K, ...]: the env axis stays the major part
+    # of a minibatch's rows, so each device's rows stay one contiguous block on that device.
+    x = x.reshape((num_samples // per_env, per_env, envs_per_minibatch, groups) + x.shape[2:])
+    x = jnp.moveaxis(x, (3, 0, 2, 1), (0, 1, 2, 3))
+    return x.reshape((num_minibatches, minibatch_size) + x.shape[4:])
+
   def one_epoch(carry, key_epoch):
-    order = jax.random.permutation(key_epoch, num_samples)
-    shuffled = jax.tree.map(
-        lambda x: x[order].reshape((num_minibatches, minibatch_size) + x.shape[1:]), data
-    )
-    return jax.lax.scan(one_minibatch, carry, shuffled)
+    key_samples, key_order = jax.random.split(key_epoch)
+    order = jax.random.permutation(  # [N, B]: each env's samples in its own random order
+        key_samples, jnp.broadcast_to(jnp.arange(num_samples)[:, None], (num_samples, num_envs)),
+        axis=0, independent=True)
+    minibatches = jax.tree.map(lambda x: deal(x, order), data)
+    if groups > 1:  # interleave the groups (with one group the order is random already)
+      sequence = jax.random.permutation(key_order, num_minibatches)
+      minibatches = jax.tree.map(lambda x: x[sequence], minibatches)
+    return jax.lax.scan(one_minibatch, carry, minibatches)
 
   (params, opt_state), metrics = jax.lax.scan(
       one_epoch, (params, opt_state), jax.random.split(key, num_epochs)
@@ -195,8 +228,7 @@ def make_train_step(
         value_coef=config.value_coef, normalize_advantages=config.normalize_advantages)
     params, opt_state, sgd_metrics = _sgd(
         lambda p, b: loss_fn(p, batch=b), optimizer, params, state.opt_state,
-        jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), data), key_sgd,
-        config.num_epochs, config.minibatch_size)
+        data, key_sgd, config.num_epochs, config.minibatch_size)
     return _finish(state, key, params, opt_state, env_state, episodes, tr, state.replay,
                    {**metrics, **sgd_metrics})
 
@@ -237,8 +269,8 @@ def make_train_step(
         log_sigma=config.log_sigma_loss)
     params, opt_state, sgd_metrics = _sgd(
         lambda p, b: loss_fn(p, batch=b), optimizer, params, state.opt_state,
-        jax.tree.map(lambda x: x.reshape((-1,) + x.shape[3:]), data), key_sgd,
-        config.num_epochs, config.minibatch_size)
+        jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), data),  # [R*T, B, ...]
+        key_sgd, config.num_epochs, config.minibatch_size)
     search_metrics = {
         "search/root_value": jnp.mean(tr.extras["root_value"]),
         "search/chosen_visits": jnp.mean(tr.extras["chosen_visits"]),
