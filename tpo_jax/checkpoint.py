@@ -85,7 +85,8 @@ class Checkpointer:
 
   def __init__(self, directory: str, max_to_keep: int = 3, keep_steps: tuple[int, ...] = ()):
     self.directory = os.path.abspath(directory)
-    _clean_temporaries(self.directory)
+    if jax.process_index() == 0:  # one process of a multi-process run tidies the shared folder
+      _clean_temporaries(self.directory)
     from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
 
     # Keep the latest `max_to_keep`, plus named steps forever (the PPO checkpoint at the switch).

@@ -96,6 +96,55 @@ def prepare_run_dir(config: config_lib.Config, name: str | None, resume: bool) -
   return run_dir
 
 
+def _is_primary() -> bool:
+  """Process 0 of a multi-process run (or the only process) writes the run's files."""
+  import jax
+
+  return jax.process_index() == 0
+
+
+def prepare_shared_run_dir(config: config_lib.Config, name: str | None, resume: bool) -> str:
+  """`prepare_run_dir` for a run of one or several processes sharing one run directory.
+
+  Process 0 checks and makes the directory; the others accept it once process 0 has, and fail
+  with it (one line, no hang) when process 0 refuses it. A multi-process run needs --name, since
+  a generated name has a timestamp the processes could disagree on.
+  """
+  import jax
+
+  if jax.process_count() == 1:
+    return prepare_run_dir(config, name, resume)
+  if name is None:
+    raise config_lib.ConfigError("a multi-process run needs --name: every process must name the "
+                                 "same run directory")
+  import numpy as np
+  from jax.experimental import multihost_utils
+
+  refused = None
+  if jax.process_index() == 0:
+    try:
+      prepare_run_dir(config, name, resume)
+    except TrainError as e:
+      refused = e
+  # Every process learns whether process 0 accepted the directory (a collective: all call it).
+  ok = multihost_utils.broadcast_one_to_all(np.int32(refused is None))
+  if refused is not None:
+    raise refused
+  if not ok:
+    raise TrainError(f"process 0 refused the run directory of --name {name} (see its error)")
+  return os.path.abspath(os.path.join(config.run_dir, name))
+
+
+class _NoMetrics:
+  """The metrics writer of processes other than 0: they log nothing."""
+
+  def write(self, step, metrics) -> None:
+    pass
+
+  def close(self) -> None:
+    pass
+
+
 # ------------------------------------------------------------------------------------------------
 # Training.
 
@@ -161,8 +210,12 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restor
   if source:  # read and check the metadata before compiling anything
     checkpoint_lib.check_compatible(checkpoint_lib.read_meta(source)[2], expected, source)
 
-  with open(os.path.join(run_dir, "config.json"), "w") as f:
-    json.dump({**config.to_dict(), "phases": list(phases)}, f, indent=2)
+  # Several processes: process 0 alone writes the run's files; every process saves checkpoints
+  # (orbax's multi-process save is collective: each writes its shards, process 0 the rest).
+  primary = _is_primary()
+  if primary:
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+      json.dump({**config.to_dict(), "phases": list(phases)}, f, indent=2)
 
   init_fn, step_fn = train_step_lib.make_train_step(config, env, phases)
   seeds = config.num_seeds
@@ -185,7 +238,8 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restor
   checkpointer = checkpoint_lib.Checkpointer(ckpt_dir, config.max_to_keep, keep_steps)
   start = int(np.max(jax.device_get(state.iteration)))
   # Rows logged after the checkpoint we continue from are dropped: they will be logged again.
-  writer = logger.MetricsWriter(run_dir, keep_until=int(np.max(jax.device_get(state.env_steps))))
+  keep_until = int(np.max(jax.device_get(state.env_steps)))
+  writer = logger.MetricsWriter(run_dir, keep_until=keep_until) if primary else _NoMetrics()
   meta = {**expected, "config": config.to_dict(), "phases": list(phases)}
 
   def save(st, it):
@@ -211,7 +265,7 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restor
   # num_evals evaluations, evenly spaced, the last one at the end of the run.
   eval_at = {int(round(end * (i + 1) / config.num_evals)) for i in range(config.num_evals)}
   bar = None
-  if progress:
+  if progress and primary:
     from tqdm import tqdm
 
     bar = tqdm(total=end, initial=start, unit="it", dynamic_ncols=True, file=sys.stdout)
@@ -267,8 +321,9 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"), restor
       bar.close()
     writer.close()
     checkpointer.close()
-  with open(final_path, "w") as f:
-    json.dump(last, f, indent=2)
+  if primary:
+    with open(final_path, "w") as f:
+      json.dump(last, f, indent=2)
   return last
 
 
@@ -296,8 +351,9 @@ def run_pair(config, run_dir, progress=True) -> dict:
   tpo = train(config, tpo_dir, ("tpo",), restore=None if resume_tpo else source,
               resume=resume_tpo, progress=progress)
   summary = {"ppo": ppo, "tpo": tpo, "switch_iteration": switch}
-  with open(os.path.join(run_dir, "summary.json"), "w") as f:
-    json.dump(summary, f, indent=2)
+  if _is_primary():
+    with open(os.path.join(run_dir, "summary.json"), "w") as f:
+      json.dump(summary, f, indent=2)
   return summary
 
 
@@ -308,7 +364,7 @@ def main(argv: list[str] | None = None) -> int:
       from tpo_jax import parallel
 
       parallel.initialize_distributed()  # before anything else touches jax
-    run_dir = prepare_run_dir(config, args.name, args.resume)
+    run_dir = prepare_shared_run_dir(config, args.name, args.resume)
     if args.restore:  # fail before compiling on a bad checkpoint
       checkpoint_lib.read_meta(args.restore)
   except (config_lib.ConfigError, TrainError, checkpoint_lib.CheckpointError) as e:
