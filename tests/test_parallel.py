@@ -1,4 +1,5 @@
-"""Data parallelism: a 4-device run equals a 1-device run of the same global batch, checkpoints
+"""Data parallelism: a 4-device run equals a 1-device run of the same global batch, the compiled
+4-device program moves nothing in the search and all-reduces gradients in the SGD, checkpoints
 move across device counts, and bad device counts fail with one clear line.
 
 The multi-device checks need 4 CPU devices, which XLA only makes when
@@ -8,10 +9,14 @@ has jax running already, so they run in a subprocess: this file run as a script 
 
 import json
 import os
+import re
+import socket
 import subprocess
 import sys
+import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -149,16 +154,171 @@ def _worker(out_dir: str) -> dict:
   }
 
 
+# ------------------------------------------------------------------------------------------------
+# What XLA makes of the 4-device program: the collectives of its compiled HLO, by program part.
+
+SEARCH_SCOPE, SGD_SCOPE = "test_scope_search", "test_scope_sgd"
+_COLLECTIVE = re.compile(r" = (.+?) (all-reduce|all-gather|all-to-all|collective-permute|"
+                         r"reduce-scatter)(?:-start)?\(")
+_ARRAY = re.compile(r"\b([a-z]+\d*)\[([\d,]*)\]")
+
+
+def _arrays(text: str) -> list[tuple[str, tuple[int, ...]]]:
+  """The (dtype, shape) of every array in an HLO shape, tuple shapes included."""
+  return [(dtype, tuple(int(d) for d in dims.split(",") if d))
+          for dtype, dims in _ARRAY.findall(text)]
+
+
+def _op_name(line: str) -> str:
+  found = re.search(r'op_name="([^"]*)"', line)
+  return found.group(1) if found else ""
+
+
+def _collectives(hlo: str) -> list[dict]:
+  """Every collective of a compiled HLO module: kind, operand arrays and JAX name stack."""
+  found = []
+  for line in hlo.splitlines():
+    match = _COLLECTIVE.search(line)
+    if match:
+      found.append({"kind": match.group(2), "arrays": _arrays(match.group(1)),
+                    "op_name": _op_name(line)})
+  return found
+
+
+def _scoped(fn, name):
+  """fn with every op it traces under the named scope `name` (shows in the HLO's op_name)."""
+
+  def wrapped(*args, **kwargs):
+    with jax.named_scope(name):
+      return fn(*args, **kwargs)
+
+  return wrapped
+
+
+def _collectives_worker() -> dict:
+  """Compiles the train step (both phases, as train.py does) for 4 devices; reads its HLO.
+
+  The search and the SGD are traced under named scopes, so each collective is attributed to the
+  part of the program it is in. Returns what the tests check (JSON-friendly).
+  """
+  from tpo_jax import search
+
+  assert jax.device_count() == NUM_DEVICES, jax.devices()
+  make_search_fn = search.make_search_fn
+  search.make_search_fn = lambda *a, **k: _scoped(make_search_fn(*a, **k), SEARCH_SCOPE)
+  train_step._sgd = _scoped(train_step._sgd, SGD_SCOPE)
+
+  c = _config()
+  env = envs.load("point", c.episode_length)
+  init_fn, step_fn = train_step.make_train_step(c, env)
+  key = jax.random.PRNGKey(0)
+  mesh = parallel.make_mesh(NUM_DEVICES)
+  init_fn, step_fn, _ = parallel.jit_train_step(init_fn, step_fn, key, mesh)
+  abstract = jax.eval_shape(init_fn, key)
+  hlo = step_fn.lower(abstract, jax.ShapeDtypeStruct((), jnp.bool_)).compile().as_text()
+
+  # Shapes in the search scope: the trees' [envs, nodes, K] arrays, per device.
+  search_config = train_step.search_config(c)
+  tree_dims = (search_config.num_nodes, search_config.num_actions)
+  search_shapes = {shape[:3] for line in hlo.splitlines() if SEARCH_SCOPE in _op_name(line)
+                   for _, shape in _arrays(line.split(" = ", 1)[-1].split("(", 1)[0])
+                   if shape[1:3] == tree_dims}
+
+  # The state on the mesh, after one TPO iteration: every env-batch leaf's shards are b envs.
+  state, _ = step_fn(init_fn(key), jnp.asarray(True))
+  batch = (state.env_state, state.episodes.running_return, state.episodes.running_length)
+  env_shards = {(leaf.shape[0], shard.data.shape[0]) for leaf in jax.tree.leaves(batch)
+                for shard in leaf.addressable_shards}
+  replay_shards = {(leaf.shape[2], shard.data.shape[2])
+                   for leaf in jax.tree.leaves(state.replay) if leaf.ndim > 2
+                   for shard in leaf.addressable_shards}
+  return {
+      "collectives": _collectives(hlo),
+      "param_shapes": [list(x.shape) for x in jax.tree.leaves(abstract.params)],
+      "search_tree_shapes": sorted(search_shapes),
+      "env_shards": sorted(env_shards),
+      "replay_shards": sorted(replay_shards),
+      "num_envs": c.num_envs,
+      "samples": c.num_envs * c.unroll_length,
+  }
+
+
+def _run_worker(args: list[str], num_devices: int = NUM_DEVICES, timeout: int = 600):
+  """This file run as a script on `num_devices` forced CPU devices; returns the finished process."""
+  flags = os.environ.get("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+  env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu",
+         "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count={num_devices}",
+         "JAX_DEFAULT_MATMUL_PRECISION": "highest"}
+  done = subprocess.run([sys.executable, os.path.abspath(__file__), *args], env=env,
+                        capture_output=True, text=True, cwd=ROOT, timeout=timeout)
+  assert done.returncode == 0, done.stderr[-3000:]
+  return done
+
+
+@pytest.fixture(scope="module")
+def compiled_four_devices():
+  done = _run_worker(["collectives"])
+  return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _part(collective: dict) -> str:
+  name = collective["op_name"]
+  return "search" if SEARCH_SCOPE in name else "sgd" if SGD_SCOPE in name else "other"
+
+
+def test_the_search_moves_nothing_between_devices(compiled_four_devices):
+  """Each device searches its own envs' trees: the only collectives left in the search are the
+  one-bit all-reduces that end its vmapped while_loops together (every tree's loop is done)."""
+  search = [c for c in compiled_four_devices["collectives"] if _part(c) == "search"]
+  moving = [c for c in search if c["kind"] != "all-reduce"
+            or any(dtype != "pred" or shape for dtype, shape in c["arrays"])]
+  assert not moving, moving[:5]
+  assert search  # the scope did catch the search (its loop flags)
+
+
+def test_the_sgd_all_reduces_gradients_once_per_minibatch(compiled_four_devices):
+  r = compiled_four_devices
+  # Compared as sorted dims: XLA may carry a kernel's gradient transposed ([64, 2] for [2, 64]).
+  dims = lambda shape: tuple(sorted(shape))
+  params = sorted(dims(s) for s in r["param_shapes"])
+  sgd = [c for c in r["collectives"] if _part(c) == "sgd"]
+  assert not [c for c in sgd if c["kind"] != "all-reduce"], sgd  # no gather of the batch
+  # Gradient all-reduces: those that carry parameter-shaped arrays. One per SGD (the PPO and the
+  # TPO branch), inside the minibatch loop (the scan over epochs, then over minibatches), and
+  # that one carries every parameter's gradient.
+  grads = [c for c in sgd if any(dims(shape) in params for _, shape in c["arrays"] if shape)]
+  assert len(grads) == 2, grads
+  for c in grads:
+    assert c["op_name"].split(SGD_SCOPE, 1)[1].count("while/body") == 2, c["op_name"]
+    carried = sorted(dims(shape) for _, shape in c["arrays"] if dims(shape) in params)
+    assert carried == params, (carried, params)
+  assert {c["op_name"].split(SGD_SCOPE)[0] for c in grads} == {
+      c["op_name"].split(SGD_SCOPE)[0] for c in sgd}  # one per branch
+
+
+def test_no_collective_gathers_the_rollout(compiled_four_devices):
+  """Nowhere in the program (SGD, normaliser, losses) is a per-sample array all-gathered; what is
+  gathered is a few [B] vectors per env step (the ring of the last 100 episodes)."""
+  r = compiled_four_devices
+  gathered = [c for c in r["collectives"] if c["kind"] != "all-reduce"]
+  big = [c for c in gathered
+         if any(int(np.prod(shape)) >= r["samples"] for _, shape in c["arrays"])]
+  assert not big, big[:5]
+
+
+def test_each_device_searches_and_plays_its_own_envs(compiled_four_devices):
+  r = compiled_four_devices
+  b = r["num_envs"] // NUM_DEVICES
+  # The search's tree arrays [envs, nodes, K] are [b, nodes, K] on each device, never [B, ...].
+  assert r["search_tree_shapes"] and {s[0] for s in r["search_tree_shapes"]} == {b}, r
+  assert r["env_shards"] == [[r["num_envs"], b]], r  # env states, running returns and lengths
+  assert r["replay_shards"] == [[r["num_envs"], b]], r
+
+
 @pytest.fixture(scope="module")
 def four_devices(tmp_path_factory):
   out_dir = tmp_path_factory.mktemp("parallel")
-  flags = os.environ.get("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
-  env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu",
-         "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count={NUM_DEVICES}",
-         "JAX_DEFAULT_MATMUL_PRECISION": "highest"}
-  done = subprocess.run([sys.executable, os.path.abspath(__file__), str(out_dir)], env=env,
-                        capture_output=True, text=True, cwd=ROOT, timeout=600)
-  assert done.returncode == 0, done.stderr[-3000:]
+  done = _run_worker(["train", str(out_dir)])
   # train() names its mesh: the first run really split its 8 envs over 4 devices.
   assert f"{NUM_DEVICES} device(s) (cpu; 1 process(es)), 2 envs per device" in done.stdout
   return json.loads(done.stdout.strip().splitlines()[-1])
@@ -184,5 +344,103 @@ def test_checkpoint_restores_across_device_counts(four_devices):
   assert 0.0 <= r["resumed_on_2_vs_4"] <= 1.0, r
 
 
+# ------------------------------------------------------------------------------------------------
+# Two processes, one run: `python -m tpo_jax.train` as processes 0 and 1 of a jax.distributed run
+# over 127.0.0.1, 2 CPU devices each, sharing one run directory.
+
+TWO_PROCESS_FLAGS = [
+    "--env", "point", "--mode", "ppo", "--name", "shared", "--no-progress", "--num_envs", "8",
+    "--unroll_length", "8", "--minibatch_size", "32", "--num_epochs", "1", "--episode_length", "8",
+    "--num_evals", "1", "--num_eval_envs", "2", "--checkpoint_every", "1"]
+
+
+def _free_port() -> int:
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    return s.getsockname()[1]
+
+
+def _two_processes(run_dir, log_dir, flags, timeout) -> list[tuple[int, str, str]]:
+  """Runs both processes to the end, or kills both after `timeout` s (a hang fails fast).
+
+  Returns each process's (returncode, stdout, stderr).
+  """
+  port, procs, logs = _free_port(), [], []
+  for rank in (0, 1):
+    env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu",
+           "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false "
+                        "--xla_force_host_platform_device_count=2",
+           "JAX_COORDINATOR_ADDRESS": f"127.0.0.1:{port}", "JAX_NUM_PROCESSES": "2",
+           "JAX_PROCESS_ID": str(rank), "TPO_JAX_CACHE": os.path.join(ROOT, ".cache", "jax-tests")}
+    out, err = (open(os.path.join(log_dir, f"{len(os.listdir(log_dir))}-{rank}.{s}"), "w+")
+                for s in ("out", "err"))
+    logs.append((out, err))
+    procs.append(subprocess.Popen(
+        [sys.executable, "-m", "tpo_jax.train", *flags, "--run_dir", str(run_dir)],
+        env=env, stdout=out, stderr=err, cwd=ROOT))
+  deadline = time.monotonic() + timeout
+  try:
+    for proc in procs:
+      proc.wait(timeout=max(deadline - time.monotonic(), 1))
+  except subprocess.TimeoutExpired:
+    pass
+  finally:
+    for proc in procs:
+      if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+  results = []
+  for proc, (out, err) in zip(procs, logs, strict=True):
+    out.seek(0)
+    err.seek(0)
+    results.append((proc.returncode, out.read(), err.read()))
+    out.close()
+    err.close()
+  return results
+
+
+def test_two_processes_share_one_run_directory(tmp_path):
+  run_root, logs = tmp_path / "runs", tmp_path / "logs"
+  run_dir = run_root / "shared"
+  logs.mkdir()
+
+  def launch(*flags, timeout=300):
+    results = _two_processes(run_root, logs, TWO_PROCESS_FLAGS + list(flags), timeout)
+    return [code for code, _, _ in results], results
+
+  def rows():
+    with open(run_dir / "metrics.jsonl") as f:
+      return [json.loads(line)["env_steps"] for line in f]
+
+  # A new run: both processes train it; only process 0 writes config, metrics and events.
+  codes, results = launch("--total_steps", str(8 * 8 * 2))
+  assert codes == [0, 0], [(c, err[-2000:]) for c, _, err in results]
+  for _, out, _ in results:
+    assert "4 device(s) (cpu; 2 process(es)), 2 envs per device" in out
+  assert rows() == [64, 128]  # one row per iteration, not one per process
+  assert len(os.listdir(run_dir / "tb")) == 1
+  assert {"config.json", "final_metrics.json"} <= set(os.listdir(run_dir))
+  assert os.path.isfile(run_dir / "checkpoints" / "2" / "commit_success.txt")
+
+  # Without --resume the existing directory is refused: by process 0, and process 1 follows it
+  # instead of waiting for a run that never starts.
+  codes, results = launch("--total_steps", str(8 * 8 * 4), timeout=120)
+  assert codes == [2, 2], [(c, err[-2000:]) for c, _, err in results]
+  assert "already exists" in results[0][2]
+  assert "process 0 refused the run directory" in results[1][2]
+
+  # --resume on both: they continue from checkpoint 2 to the new end, iteration 4.
+  codes, results = launch("--total_steps", str(8 * 8 * 4), "--resume")
+  assert codes == [0, 0], [(c, err[-2000:]) for c, _, err in results]
+  assert rows() == [64, 128, 192, 256]
+  assert len(os.listdir(run_dir / "tb")) == 2  # one events file per launch, from process 0
+  assert os.path.isfile(run_dir / "checkpoints" / "4" / "commit_success.txt")
+  with open(run_dir / "final_metrics.json") as f:
+    assert json.load(f)["train/iteration"] == 4
+
+
 if __name__ == "__main__":
-  print(json.dumps(_worker(sys.argv[1])))
+  if sys.argv[1] == "collectives":
+    print(json.dumps(_collectives_worker()))
+  else:
+    print(json.dumps(_worker(sys.argv[2])))
