@@ -1,10 +1,13 @@
 """Data parallelism: a 4-device run equals a 1-device run of the same global batch, the compiled
 4-device program moves nothing in the search and all-reduces gradients in the SGD, checkpoints
-move across device counts, and bad device counts fail with one clear line.
+move across device counts, two processes share one run, and bad device counts fail with one
+clear line.
 
 The multi-device checks need 4 CPU devices, which XLA only makes when
 XLA_FLAGS=--xla_force_host_platform_device_count=4 is set before jax starts; this pytest process
-has jax running already, so they run in a subprocess: this file run as a script (`_worker`).
+has jax running already, so they run in a subprocess: this file run as a script (`_worker`,
+`_collectives_worker`), or `python -m tpo_jax.train` as two processes of one jax.distributed run.
+Every subprocess has a timeout, so a hang fails the test.
 """
 
 import json
@@ -86,6 +89,18 @@ def test_env_batch_leaves_are_split_and_the_rest_replicated(num_seeds):
 # Four CPU devices, in a subprocess.
 
 
+def _run_worker(args: list[str], num_devices: int = NUM_DEVICES, timeout: int = 600):
+  """This file run as a script on `num_devices` forced CPU devices; returns the finished process."""
+  flags = os.environ.get("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+  env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu",
+         "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count={num_devices}",
+         "JAX_DEFAULT_MATMUL_PRECISION": "highest"}
+  done = subprocess.run([sys.executable, os.path.abspath(__file__), *args], env=env,
+                        capture_output=True, text=True, cwd=ROOT, timeout=timeout)
+  assert done.returncode == 0, done.stderr[-3000:]
+  return done
+
+
 def _worker(out_dir: str) -> dict:
   """Trains on 4 devices and on 1, restores across device counts; returns what the test checks."""
   jax.config.update("jax_compilation_cache_dir", os.path.join(ROOT, ".cache", "jax-tests"))
@@ -152,6 +167,47 @@ def _worker(out_dir: str) -> dict:
       "layout_on_2": sorted(set(layout)),
       "iterations": int(four.iteration),
   }
+
+
+@pytest.fixture(scope="module")
+def four_devices(tmp_path_factory):
+  out_dir = tmp_path_factory.mktemp("parallel")
+  done = _run_worker(["train", str(out_dir)])
+  # train() names its mesh: the first run really split its 8 envs over 4 devices.
+  assert f"{NUM_DEVICES} device(s) (cpu; 1 process(es)), 2 envs per device" in done.stdout
+  return {**json.loads(done.stdout.strip().splitlines()[-1]), "out_dir": str(out_dir)}
+
+
+def test_four_devices_equal_one_device_on_the_same_global_batch(four_devices):
+  r = four_devices
+  assert r["iterations"] == 4  # 2 PPO + 2 TPO iterations
+  # Within rtol 1e-4 / atol 1e-5 (score <= 1); -1 would mean a shape or integer leaf differs.
+  assert 0.0 <= r["params_4_vs_1"] <= 1.0, r
+  assert 0.0 <= r["state_4_vs_1"] <= 1.0, r  # Adam moments, normaliser, envs, replay, episodes
+  np.testing.assert_allclose(*r["eval_4_vs_1"], rtol=1e-4)
+
+
+def test_checkpoint_restores_across_device_counts(four_devices):
+  r = four_devices
+  assert r["reshard_2_vs_1_exact"], r
+  # Restored onto 2 devices, every leaf has the sharding the 2-device program asks for.
+  assert all(spec == want and count == 2 for spec, count, want in r["layout_on_2"]), r
+  assert {spec for spec, _, _ in r["layout_on_2"]} == {
+      "P()", "P('data',)", "P(None, None, 'data')"}
+  # Saved by 4 devices at iteration 3, continued on 2: the same final state as the 4-device run.
+  assert 0.0 <= r["resumed_on_2_vs_4"] <= 1.0, r
+
+
+def test_a_four_device_checkpoint_loads_without_a_target_on_one_device(four_devices):
+  """evaluate's path (checkpoint.load_policy) on this 1-device process: orbax refuses a checkpoint
+  of another topology unless given a target, which restore_raw builds from the saved shapes."""
+  from tpo_jax import checkpoint
+
+  assert jax.device_count() == 1
+  four, _ = checkpoint.load_policy(os.path.join(four_devices["out_dir"], f"devices{NUM_DEVICES}"))
+  one, _ = checkpoint.load_policy(os.path.join(four_devices["out_dir"], "devices1"))
+  obs = np.linspace(-2.0, 2.0, 8, dtype=np.float32).reshape(4, 2)
+  np.testing.assert_allclose(four(obs), one(obs), rtol=1e-4, atol=1e-5)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -243,18 +299,6 @@ def _collectives_worker() -> dict:
   }
 
 
-def _run_worker(args: list[str], num_devices: int = NUM_DEVICES, timeout: int = 600):
-  """This file run as a script on `num_devices` forced CPU devices; returns the finished process."""
-  flags = os.environ.get("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
-  env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu",
-         "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count={num_devices}",
-         "JAX_DEFAULT_MATMUL_PRECISION": "highest"}
-  done = subprocess.run([sys.executable, os.path.abspath(__file__), *args], env=env,
-                        capture_output=True, text=True, cwd=ROOT, timeout=timeout)
-  assert done.returncode == 0, done.stderr[-3000:]
-  return done
-
-
 @pytest.fixture(scope="module")
 def compiled_four_devices():
   done = _run_worker(["collectives"])
@@ -313,35 +357,6 @@ def test_each_device_searches_and_plays_its_own_envs(compiled_four_devices):
   assert r["search_tree_shapes"] and {s[0] for s in r["search_tree_shapes"]} == {b}, r
   assert r["env_shards"] == [[r["num_envs"], b]], r  # env states, running returns and lengths
   assert r["replay_shards"] == [[r["num_envs"], b]], r
-
-
-@pytest.fixture(scope="module")
-def four_devices(tmp_path_factory):
-  out_dir = tmp_path_factory.mktemp("parallel")
-  done = _run_worker(["train", str(out_dir)])
-  # train() names its mesh: the first run really split its 8 envs over 4 devices.
-  assert f"{NUM_DEVICES} device(s) (cpu; 1 process(es)), 2 envs per device" in done.stdout
-  return json.loads(done.stdout.strip().splitlines()[-1])
-
-
-def test_four_devices_equal_one_device_on_the_same_global_batch(four_devices):
-  r = four_devices
-  assert r["iterations"] == 4  # 2 PPO + 2 TPO iterations
-  # Within rtol 1e-4 / atol 1e-5 (score <= 1); -1 would mean a shape or integer leaf differs.
-  assert 0.0 <= r["params_4_vs_1"] <= 1.0, r
-  assert 0.0 <= r["state_4_vs_1"] <= 1.0, r  # Adam moments, normaliser, envs, replay, episodes
-  np.testing.assert_allclose(*r["eval_4_vs_1"], rtol=1e-4)
-
-
-def test_checkpoint_restores_across_device_counts(four_devices):
-  r = four_devices
-  assert r["reshard_2_vs_1_exact"], r
-  # Restored onto 2 devices, every leaf has the sharding the 2-device program asks for.
-  assert all(spec == want and count == 2 for spec, count, want in r["layout_on_2"]), r
-  assert {spec for spec, _, _ in r["layout_on_2"]} == {
-      "P()", "P('data',)", "P(None, None, 'data')"}
-  # Saved by 4 devices at iteration 3, continued on 2: the same final state as the 4-device run.
-  assert 0.0 <= r["resumed_on_2_vs_4"] <= 1.0, r
 
 
 # ------------------------------------------------------------------------------------------------

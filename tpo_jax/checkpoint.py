@@ -174,11 +174,21 @@ def _check_shapes(restored: Any, target: Any, where: str) -> None:
 
 
 def restore_raw(path: str) -> tuple[dict, dict]:
-  """The saved state as nested dicts of arrays (no target needed), and its meta."""
+  """The saved state as nested dicts of arrays (no target needed), and its meta.
+
+  Every array comes back on this process's first device, whatever the device count of the run
+  that saved it (orbax refuses a checkpoint saved on another topology without a target, so the
+  target is built from the saved shapes and dtypes).
+  """
   directory, step, meta = read_meta(path)
   try:
-    manager = ocp.CheckpointManager(directory)
-    state = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore())).state
+    manager = ocp.CheckpointManager(directory, item_handlers={
+        "state": ocp.StandardCheckpointHandler(), "meta": ocp.JsonCheckpointHandler()})
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
+                            manager.item_metadata(step)["state"])
+    state = manager.restore(
+        step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))).state
     manager.close()
   except Exception as e:
     raise CheckpointError(
