@@ -124,7 +124,7 @@ def prepare_shared_run_dir(config: config_lib.Config, name: str | None, resume: 
   if jax.process_index() == 0:
     try:
       prepare_run_dir(config, name, resume)
-    except TrainError as e:
+    except (TrainError, OSError) as e:
       refused = e
   # Every process learns whether process 0 accepted the directory (a collective: all call it).
   ok = multihost_utils.broadcast_one_to_all(np.int32(refused is None))
