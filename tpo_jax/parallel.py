@@ -14,13 +14,14 @@ fields, not guessed from sizes:
     (seeds vmapped: one more leading axis, so every env axis moves up by one)
 
 The train step itself is unchanged: `jax.jit` with these shardings as in/out shardings lets XLA
-partition the rollout and the tree search (both vmapped over envs, so each device plays and
-searches its own B/D envs, trees included). Where the program mixes envs (normaliser statistics,
-episode returns, the shuffled minibatches of the SGD) XLA inserts the collectives: sums become
-all-reduces, the shuffled minibatch gather becomes an all-gather of the iteration's samples (after
-which every device runs the whole SGD: docs/multi_gpu.md lists this and the other costs read from
-the compiled program). The result is the same program as on one device, up to float summation
-order, so a D-device run of a global batch B equals a 1-device run of the same B
+partition the rollout and the tree search (both vmapped over envs, gathers included, so each
+device plays and searches its own B/D envs, trees included, and the search moves nothing between
+devices). The SGD deals its minibatches per env (`train_step._sgd`), so each device computes the
+gradient of its envs' share of a minibatch and XLA all-reduces the gradients. Where else the
+program mixes envs (normaliser statistics, episode returns, the losses' means) sums become
+all-reduces. docs/multi_gpu.md lists the collectives read from the compiled program, and
+tests/test_parallel.py keeps them so. The result is the same program as on one device, up to
+float summation order, so a D-device run of a global batch B equals a 1-device run of the same B
 (tests/test_parallel.py).
 
 Multi-host: `initialize_distributed()` (before anything else touches jax) joins the processes, and
