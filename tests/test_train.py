@@ -33,7 +33,9 @@ def test_ppo_learns_the_point_env():
   _, history = _run(_point_config())
   first, last = history[0]["train/return"], history[-1]["train/return"]
   assert first < -10.0
-  assert last > -3.0, f"PPO only reached {last}"  # measured: -2.4 (reward normalisation on)
+  # Measured on seed 0: -2.4 with reward normalisation on (-2.06 +- 0.1 over seeds 0-5 without);
+  # -3.0 leaves room for the seed and is still far above a random policy (-20).
+  assert last > -3.0, f"PPO only reached {last}"
 
 
 def test_same_seed_same_metrics():

@@ -96,7 +96,8 @@ class Checkpointer:
 
   def __init__(self, directory: str, max_to_keep: int = 3, keep_steps: tuple[int, ...] = ()):
     self.directory = os.path.abspath(directory)
-    _clean_temporaries(self.directory)
+    if jax.process_index() == 0:  # one process of a multi-process run tidies the shared folder
+      _clean_temporaries(self.directory)
     from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
 
     # Keep the latest `max_to_keep`, plus named steps forever (the PPO checkpoint at the switch).
@@ -304,11 +305,21 @@ def _check_shapes(restored: Any, target: Any, where: str) -> None:
 
 
 def restore_raw(path: str) -> tuple[dict, dict]:
-  """The saved state as nested dicts of arrays (no target needed), and its meta."""
+  """The saved state as nested dicts of arrays (no target needed), and its meta.
+
+  Every array comes back on this process's first device, whatever the device count of the run
+  that saved it (orbax refuses a checkpoint saved on another topology without a target, so the
+  target is built from the saved shapes and dtypes).
+  """
   directory, step, meta = read_meta(path)
   try:
-    manager = ocp.CheckpointManager(directory)
-    state = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore())).state
+    manager = ocp.CheckpointManager(directory, item_handlers={
+        "state": ocp.StandardCheckpointHandler(), "meta": ocp.JsonCheckpointHandler()})
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
+                            manager.item_metadata(step)["state"])
+    state = manager.restore(
+        step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))).state
     manager.close()
   except Exception as e:
     raise CheckpointError(
