@@ -1,0 +1,42 @@
+"""Regenerates tests/data/pendulum_ppo: the saved PPO checkpoint the TPO regression guard
+(tests/test_train.py::test_tpo_from_a_saved_pendulum_checkpoint_keeps_its_std_and_return)
+starts from.   python tests/make_pendulum_checkpoint.py   (about a minute on CPU)
+"""
+
+import os
+import shutil
+
+import jax
+import jax.numpy as jnp
+
+from tpo_jax import checkpoint, envs, train_step
+from tpo_jax import config as config_lib
+from tpo_jax import train as train_cli
+
+HERE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "pendulum_ppo")
+OVERRIDES = {"num_envs": 64, "unroll_length": 16, "minibatch_size": 128, "num_epochs": 10,
+             "total_steps": 64 * 16 * 90, "num_simulations": 8, "num_actions": 8}
+PPO_ITERATIONS = 60
+
+
+def config():
+  return config_lib.make("pendulum", overrides=OVERRIDES)
+
+
+def main():
+  c = config()
+  env = envs.load("pendulum", c.episode_length)
+  init_fn, step_fn = train_step.make_train_step(c, env, ("ppo",))
+  step_fn = jax.jit(step_fn)
+  state = jax.jit(init_fn)(jax.random.PRNGKey(0))
+  for _ in range(PPO_ITERATIONS):
+    state, metrics = step_fn(state, jnp.asarray(False))
+  print("train/return at the switch", float(metrics["train/return"]))
+  shutil.rmtree(HERE, ignore_errors=True)
+  saver = checkpoint.Checkpointer(os.path.join(HERE, "checkpoints"))
+  saver.save(PPO_ITERATIONS, state, {**train_cli._expected_meta(c, env), "config": c.to_dict()})
+  saver.close()
+
+
+if __name__ == "__main__":
+  main()
