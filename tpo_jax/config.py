@@ -53,7 +53,7 @@ class Config:
   sigma_coef: float = 1.0  # c2
   log_sigma_loss: bool = False  # Eq. (8) on σ (paper) or on log σ
   sigma_target: str = "policy"  # σ_TS: policy | visits | smoothed | unbiased (docs/fidelity.md)
-  clip_targets: bool = True  # μ_TS of the actions the env plays, clipped to [-1, 1]
+  clip_targets: bool = False  # μ_TS of the actions the env plays, clipped to [-1, 1]
   tpo_learning_rate: float = 3e-4  # Adam's step in the TPO phase (Table 2: 3e-4 and 9e-4)
   replay_iterations: int = 0  # M: past TPO iterations kept beside the current one
   # Tree search (Table 2; see docs/search.md).
