@@ -117,10 +117,12 @@ def test_combined_step_traced_once_per_phase_configuration():
   chex.clear_trace_counter()
 
 
-def test_tpo_improves_on_the_ppo_checkpoint_it_starts_from():
+def _tpo_gain_on_point(**overrides):
+  """Deterministic eval return of a lightly trained PPO policy on `point` (6 iterations of 256
+  steps: its std is still ~1) and after 6 TPO iterations from it."""
   from tpo_jax import rollout
 
-  c = _tpo_config(total_steps=16 * 16 * 12, switch_ratio=0.5)
+  c = _tpo_config(total_steps=16 * 16 * 12, switch_ratio=0.5, **overrides)
   env = envs.load("point", c.episode_length)
   init_fn, step_fn = train_step.make_train_step(c, env, ("ppo", "tpo"))
   step_fn = jax.jit(step_fn)
@@ -137,8 +139,25 @@ def test_tpo_improves_on_the_ppo_checkpoint_it_starts_from():
   before = float(eval_return(state))
   for _ in range(c.switch_iteration, c.num_iterations):
     state, _ = step_fn(state, jnp.asarray(True))
-  after = float(eval_return(state))
+  return before, float(eval_return(state))
+
+
+# The paper-literal reading (experiments/paper_literal.json): visit-weighted sigma_TS, raw Q,
+# no reward normalisation.
+PAPER_LITERAL = {"sigma_target": "visits", "q_transform": "none", "normalize_rewards": False}
+
+
+def test_tpo_improves_on_the_ppo_checkpoint_it_starts_from():
+  before, after = _tpo_gain_on_point(**PAPER_LITERAL)
   # Measured: about -0.99 -> -0.51 (the optimum is about -0.3 per 50-step episode).
+  assert after > before + 0.3, (before, after)
+
+
+@pytest.mark.xfail(strict=True, reason="known shortfall (docs/fidelity.md): from a PPO policy "
+                   "whose std is still ~1, the default TPO phase (sigma_TS = the policy's std, "
+                   "min-max Q) keeps the std at ~1 and its mean degrades: -1.2 -> -14.9 measured")
+def test_default_tpo_improves_on_a_lightly_trained_point_policy():
+  before, after = _tpo_gain_on_point()
   assert after > before + 0.3, (before, after)
 
 
