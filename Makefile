@@ -30,10 +30,11 @@ train: $(STAMP)
 	  $(if $(NAME),--name $(NAME)) $(ARGS)
 
 test: $(STAMP)
+	$(BIN)/ruff check tpo_jax tests benchmarks experiments
 	$(BIN)/python -m pytest
 
 lint: $(STAMP)
-	$(BIN)/ruff check tpo_jax tests benchmarks
+	$(BIN)/ruff check tpo_jax tests benchmarks experiments
 
 eval: $(STAMP)
 	$(if $(RUN),,$(error usage: make eval RUN=runs/<name> [ARGS="--episodes 10 --render episode.html"]))
