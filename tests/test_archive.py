@@ -1,0 +1,79 @@
+"""A run packed into bounded parts, unpacked elsewhere and resumed: the loop that carries long
+GPU runs across short device calls (benchmarks/gpu_run.sh), checked on CPU with `point`."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from tpo_jax import archive
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _make_run(tmp_path):
+  run = tmp_path / "runs" / "r1"
+  (run / "checkpoints" / "3").mkdir(parents=True)
+  (run / "config.json").write_text(json.dumps({"env": "point"}))
+  (run / "checkpoints" / "3" / "blob").write_bytes(os.urandom(50_000))  # incompressible
+  return run
+
+
+def test_pack_cuts_parts_and_unpack_restores_every_byte(tmp_path):
+  run = _make_run(tmp_path)
+  paths = archive.pack(str(run), str(tmp_path / "out"), max_bytes=20_000)
+  parts = [p for p in paths if ".tar.gz." in p]
+  assert len(parts) >= 3 and all(os.path.getsize(p) <= 20_000 for p in parts)
+  target = archive.unpack(str(tmp_path / "out"), str(tmp_path / "elsewhere"))
+  for rel in ("config.json", "checkpoints/3/blob"):
+    assert open(os.path.join(target, rel), "rb").read() == (run / rel).read_bytes()
+  with pytest.raises(archive.ArchiveError, match="already exists"):
+    archive.unpack(str(tmp_path / "out"), str(tmp_path / "elsewhere"))
+
+
+def test_unpack_refuses_a_missing_or_damaged_part_before_writing(tmp_path):
+  run = _make_run(tmp_path)
+  paths = archive.pack(str(run), str(tmp_path / "out"), max_bytes=20_000)
+  part = next(p for p in paths if p.endswith(".001"))
+  data = open(part, "rb").read()
+  open(part, "wb").write(data[:-1] + bytes([data[-1] ^ 1]))
+  with pytest.raises(archive.ArchiveError, match="damaged"):
+    archive.unpack(str(tmp_path / "out"), str(tmp_path / "elsewhere"))
+  os.remove(part)
+  with pytest.raises(archive.ArchiveError, match="missing"):
+    archive.unpack(str(tmp_path / "out"), str(tmp_path / "elsewhere"))
+  assert not (tmp_path / "elsewhere").exists()
+
+
+def _gpu_run(tmp_path, call, *flags):
+  out = tmp_path / f"out{call}"
+  env = {**os.environ, "NO_WHEELS": "1", "PYTHON": sys.executable, "OUT": str(out),
+         "RUNS": str(tmp_path / f"runs{call}"), "PARTS": str(tmp_path / f"carry{call}"),
+         "JAX_PLATFORMS": "cpu"}
+  proc = subprocess.run(["bash", "benchmarks/gpu_run.sh", "loop", "300", *flags], cwd=ROOT,
+                        env=env, capture_output=True, text=True, timeout=300)
+  assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+  return out
+
+
+def _rows(path):
+  with open(path) as f:
+    return [json.loads(line) for line in f]
+
+
+def test_a_run_continues_across_calls_bit_for_bit(tmp_path):
+  flags = ["--env", "point", "--preset", "smoke", "--mode", "ppo", "--num_evals", "0",
+           "--checkpoint_every", "2"]
+  # Call 1 trains 6 iterations; its parts are "carried" to call 2, which resumes on a fresh
+  # folder and extends the run to 12. The result must equal one uninterrupted 12-iteration run.
+  out1 = _gpu_run(tmp_path, 1, *flags, "--total_steps", str(6 * 128))
+  os.rename(out1, tmp_path / "carry2")
+  _gpu_run(tmp_path, 2, "--total_steps", str(12 * 128))
+  _gpu_run(tmp_path, 3, *flags, "--total_steps", str(12 * 128))
+  resumed = _rows(tmp_path / "runs2" / "loop" / "metrics.jsonl")
+  straight = _rows(tmp_path / "runs3" / "loop" / "metrics.jsonl")
+  keys = ["train/return", "ppo/policy_loss", "ppo/value_loss", "env_steps"]
+  assert [[r.get(k) for k in keys] for r in resumed] == [[r.get(k) for k in keys] for r in straight]
+  assert len(straight) == 12
