@@ -208,6 +208,44 @@ def quality(env, config: SearchConfig, batch_size: int, seed: int) -> dict:
 
 
 # ------------------------------------------------------------------------------------------------
+# Agreement of parallel simulations with the sequential search (any env).
+
+
+def agreement(env, base: SearchConfig, parallels: list[int], batch_size: int, seed: int) -> list:
+  """How close a search with P parallel simulations comes to the P = 1 search from the same
+  states with the same random draws (so the same root children): the fraction of envs where it
+  plays the same child, the total-variation distance of the root visit distributions, and the
+  mean |mu_TS(P) - mu_TS(1)| in units of the policy's std. Networks are freshly initialised (the
+  search's own bookkeeping is what differs between P values, not the networks)."""
+  net = networks.make_networks(env.observation_size, env.action_size)
+  params = net.init(jax.random.PRNGKey(seed))
+  stats = normalizer.init(env.observation_size)
+  roots = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(seed + 1), batch_size))
+  key = jax.random.PRNGKey(seed + 2)
+
+  def run(p):
+    config = dataclasses.replace(base, parallel_simulations=p)
+    return jax.jit(search_lib.make_search_fn(env, net, config))(params, stats, roots, key)
+
+  ref = run(1)
+  std = jnp.mean(net.policy(params, roots.obs)[1])
+  rows = []
+  for p in parallels:
+    out = ref if p == 1 else run(p)
+    visits = out.visits / jnp.sum(out.visits, -1, keepdims=True)
+    ref_visits = ref.visits / jnp.sum(ref.visits, -1, keepdims=True)
+    rows.append({
+        "env": env.name,
+        "parallel": p,
+        "rounds": base.num_simulations // p,
+        "same_played_child": float(jnp.mean(out.action_index == ref.action_index)),
+        "visits_tv_distance": float(jnp.mean(0.5 * jnp.sum(jnp.abs(visits - ref_visits), -1))),
+        "mu_ts_error_in_std": float(jnp.mean(jnp.abs(out.mean - ref.mean)) / std),
+    })
+  return rows
+
+
+# ------------------------------------------------------------------------------------------------
 # Shell.
 
 
@@ -235,7 +273,11 @@ def main(argv=None):
   parser.add_argument("--virtual-loss", type=float, default=SearchConfig.virtual_loss)
   parser.add_argument("--repeats", type=int, default=5)
   parser.add_argument("--raw-steps", type=int, default=20)
+  parser.add_argument("--q-transform", choices=["minmax", "none"], default="minmax",
+                      help="Q in PUCT (training's default: minmax)")
   parser.add_argument("--quality", action="store_true", help="search quality against P (point)")
+  parser.add_argument("--agreement", action="store_true",
+                      help="played child / visits / mu_TS of each P against P = 1, same draws")
   parser.add_argument("--memory", action="store_true", help="tree bytes per env only (no run)")
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--out", default=None, help="write the rows as JSON here")
@@ -250,6 +292,7 @@ def main(argv=None):
       c_puct=args.c_puct,
       virtual_loss=args.virtual_loss,
       temperature_mode="greedy",
+      q_transform=args.q_transform,
   )
   rows = []
   if args.quality:
@@ -258,6 +301,9 @@ def main(argv=None):
     for p in args.parallel:
       config = dataclasses.replace(base, parallel_simulations=p)
       rows.append(quality(env, config, max(args.batch), args.seed))
+    keys = list(rows[0])
+  elif args.agreement:
+    rows = agreement(env, base, sorted(set([1] + args.parallel)), max(args.batch), args.seed)
     keys = list(rows[0])
   elif args.memory:
     for expand, storage in (("all", "edges"), ("all", "nodes"), ("lazy", "nodes")):

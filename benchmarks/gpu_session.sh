@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One device call's worth of GPU measurements; every log and JSON lands in $OUT.
-#   bash benchmarks/gpu_session.sh ENV PART...    parts: latency ppo search train
+#   bash benchmarks/gpu_session.sh ENV PART...    parts: latency ppo search agreement train
 # Expects the wheels from ../shared/tools/device-wheels.sh in .whl/ (MuJoCo/MJX/brax).
 set -u
 env_name=${1:-ant}; shift
@@ -32,6 +32,9 @@ for part in "$@"; do
     search) timeout 240 python benchmarks/bench_search.py --env $env_name \
            --batch ${BATCHES:-1,64,256,1024} --parallel ${PARALLEL:-1,8} \
            --out $OUT/bench_search_$env_name.json 2>&1 | grep -v -i warn | tail -20 ;;
+    agreement) timeout 240 python benchmarks/bench_search.py --env $env_name --agreement \
+           --parallel 1,2,4,8,16 --batch 256 --out $OUT/agreement_$env_name.json 2>&1 \
+           | grep -v -i warn | tail -10 ;;
     train) timeout ${TRAIN_S:-200} python -m tpo_jax.train --env $env_name --mode tpo \
            --total_steps ${STEPS:-8192} --num_evals 0 --run_dir /tmp/runs --name t_$env_name \
            --no-progress ${TRAIN_ARGS:-} 2>&1 | grep -v -i warn | tail -5
