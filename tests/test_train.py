@@ -142,8 +142,8 @@ def _tpo_gain_on_point(**overrides):
   return before, float(eval_return(state))
 
 
-# The paper-literal reading (experiments/paper_literal.json): visit-weighted sigma_TS, raw Q,
-# no reward normalisation.
+# The paper-literal reading (experiments/configs/paper_literal.json): visit-weighted sigma_TS,
+# raw Q, no reward normalisation.
 PAPER_LITERAL = {"sigma_target": "visits", "q_transform": "none", "normalize_rewards": False}
 
 
@@ -224,7 +224,7 @@ def pendulum_guard():
 def test_tpo_from_a_saved_pendulum_checkpoint_keeps_its_std(pendulum_guard):
   """Regression guard for the sigma collapse: a few TPO iterations from a saved PPO checkpoint
   must keep the policy's std above half its value at the switch. The paper-literal targets
-  (sigma_target="visits", raw Q, c2 = 1: `experiments/paper_literal.json`) shrink it every
+  (sigma_target="visits", raw Q, c2 = 1: `experiments/configs/paper_literal.json`) shrink it every
   iteration and fail this (measured: 0.59 -> 0.11 in 8 iterations; the default: 0.59 -> 0.62)."""
   (std_before, _), (std_after, _) = pendulum_guard
   assert std_after > 0.5 * std_before, (std_before, std_after)

@@ -126,12 +126,14 @@ class Checkpointer:
                                   meta=ocp.args.JsonSave(meta)),
           force=True)
       self._manager.wait_until_finished()
-      write_manifest(step_dir)
+      if jax.process_index() == 0:  # one writer of a multi-process run's shared folder
+        write_manifest(step_dir)
     except Exception as e:  # orbax and tensorstore raise many kinds; OSError for a full disk
       gc.collect()  # the failed tasks report now, while their loggers are quiet
-      _clean_temporaries(self.directory)
-      if os.path.isdir(step_dir):
-        shutil.rmtree(step_dir, ignore_errors=True)
+      if jax.process_index() == 0:
+        _clean_temporaries(self.directory)
+        if os.path.isdir(step_dir):
+          shutil.rmtree(step_dir, ignore_errors=True)
       kept = latest_complete(self.directory)
       raise CheckpointError(
           f"could not save checkpoint {step} in {self.directory} ({_reason(e)}); "
