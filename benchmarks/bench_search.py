@@ -47,17 +47,6 @@ def _tree_bytes(tree) -> int:
   return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree))
 
 
-def _env_steps(config: SearchConfig, batch_size: int) -> int:
-  """Env steps taken by one decision for `batch_size` envs."""
-  s, k = config.num_simulations, config.num_actions
-  if config.lazy:
-    return batch_size * s
-  steps = batch_size * k * (s + 1)
-  if config.state_storage == "nodes":
-    steps += batch_size * s
-  return steps
-
-
 def _time(fn, *args, repeats: int) -> tuple[float, float]:
   """(compile + first call seconds, median seconds of `repeats` later calls)."""
   start = time.perf_counter()
@@ -124,7 +113,7 @@ def bench(env, config: SearchConfig, batch_size: int, args) -> dict:
   tree = jax.eval_shape(search_fn, params, stats, roots, jax.random.PRNGKey(0)).tree
   state_bytes = _tree_bytes(jax.eval_shape(env.reset, jax.random.PRNGKey(0)))
   first, latency = _time(decide, params, stats, roots, jax.random.PRNGKey(4), repeats=args.repeats)
-  steps = _env_steps(config, batch_size)
+  steps = config.env_steps(batch_size)
   p, k = config.parallel_simulations, config.num_actions
   raw_batch = batch_size * p * (1 if config.lazy else k)
   raw = _raw_throughput(env, raw_batch, args.raw_steps, args.repeats)

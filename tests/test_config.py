@@ -7,6 +7,7 @@ import pytest
 
 from tpo_jax import config
 from tpo_jax import train as train_cli
+from tpo_jax.search_config import SearchConfig
 
 
 def test_base_is_table_2():
@@ -64,6 +65,24 @@ def test_config_file_that_does_not_parse(tmp_path):
   path.write_text(json.dumps({"num_envs": 8, "unknown_field": 1}))
   with pytest.raises(config.ConfigError, match="unknown config field 'unknown_field'"):
     train_cli.parse(["--config", str(path)])
+
+
+def test_search_settings_come_from_one_place():
+  """Config.search is SearchConfig of Config's same-named fields: one source for them."""
+  names = SearchConfig.field_names()
+  assert set(names) <= {f.name for f in dataclasses.fields(config.Config)}
+  c = config.make("point", overrides={"c_puct": 1.5, "expand": "lazy", "q_transform": "none"})
+  assert isinstance(c.search, SearchConfig)
+  assert {n: getattr(c.search, n) for n in names} == {n: getattr(c, n) for n in names}
+
+
+def test_bad_search_setting_is_one_line_and_creates_nothing(tmp_path, capsys):
+  """SearchConfig's rules run in config.validate: one line, before the run directory exists."""
+  argv = ["--env", "point", "--c_puct", "-1", "--run_dir", str(tmp_path / "runs"), "--name", "x"]
+  assert train_cli.main(argv) == 2
+  err = capsys.readouterr().err.strip()
+  assert err == "error: c_puct must be >= 0, got -1.0"
+  assert not (tmp_path / "runs").exists()
 
 
 def test_main_exits_nonzero_with_one_line(capsys):

@@ -274,7 +274,7 @@ def _collectives_worker() -> dict:
   hlo = step_fn.lower(abstract, jax.ShapeDtypeStruct((), jnp.bool_)).compile().as_text()
 
   # Shapes in the search scope: the trees' [envs, nodes, K] arrays, per device.
-  search_config = train_step.search_config(c)
+  search_config = c.search
   tree_dims = (search_config.num_nodes, search_config.num_actions)
   search_shapes = {shape[:3] for line in hlo.splitlines() if SEARCH_SCOPE in _op_name(line)
                    for _, shape in _arrays(line.split(" = ", 1)[-1].split("(", 1)[0])

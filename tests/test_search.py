@@ -316,6 +316,39 @@ def test_config_validation(kwargs):
     SearchConfig(**kwargs)
 
 
+@pytest.mark.parametrize("expand, storage, steps, calls", [
+    ("all", "edges", 3 * 4 * 9, 1 + 8), ("all", "nodes", 3 * 4 * 9 + 3 * 8, 1 + 2 * 8),
+    ("lazy", "nodes", 3 * 8, 8), ("lazy", "edges", 3 * 8, 8),
+])
+def test_env_step_account_matches_the_search(expand, storage, steps, calls, monkeypatch):
+  """SearchConfig.env_steps/env_calls (sweep's estimate, bench_search) count what search() steps."""
+  config = SearchConfig(num_simulations=8, num_actions=4, expand=expand, state_storage=storage)
+  env = envs.load("point")
+  counter = {"states": 0, "calls": 0}
+
+  def step_fn(state, action):
+    return env.step(state, action)
+
+  def counting_step(states, actions):  # search._step, counted at trace time
+    counter["calls"] += 1
+    counter["states"] += states.obs.shape[0] * states.obs.shape[1]
+    return jax.vmap(jax.vmap(step_fn))(states, actions)
+
+  roots = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
+  policy = lambda obs: (jnp.zeros(obs.shape[:-1] + (2,)), jnp.ones(obs.shape[:-1] + (2,)))
+  value = lambda obs: jnp.zeros(obs.shape[:-1])
+  monkeypatch.setattr(search_lib, "_step", lambda _, s, a: counting_step(s, a))
+  # fori_loop traces its body once: this counts the root's call, then one round's.
+  jax.eval_shape(lambda r, k: search_lib.search(policy, value, step_fn, r, k, config),
+                 roots, jax.random.PRNGKey(1))
+  rounds = config.num_rounds
+  root_calls = 0 if config.lazy else 1
+  round_calls = counter["calls"] - root_calls
+  round_states = counter["states"] - 3 * 4 * root_calls
+  assert root_calls + rounds * round_calls == calls == config.env_calls
+  assert 3 * 4 * root_calls + rounds * round_states == steps == config.env_steps(3)
+
+
 def test_config_defaults_are_table_2():
   c = SearchConfig()
   assert (c.num_simulations, c.num_actions, c.c_puct) == (32, 32, 3.0)

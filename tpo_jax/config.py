@@ -16,6 +16,7 @@ import math
 from typing import Any
 
 from tpo_jax import envs
+from tpo_jax.search_config import SearchConfig, SearchConfigError
 
 
 class ConfigError(ValueError):
@@ -56,7 +57,7 @@ class Config:
   clip_targets: bool = False  # μ_TS of the actions the env plays, clipped to [-1, 1]
   tpo_learning_rate: float = 3e-4  # Adam's step in the TPO phase (Table 2: 3e-4 and 9e-4)
   replay_iterations: int = 0  # M: past TPO iterations kept beside the current one
-  # Tree search (Table 2; see docs/search.md).
+  # Tree search (Table 2; see docs/search.md): the fields named as SearchConfig's make `search`.
   num_simulations: int = 32
   num_actions: int = 32
   c_puct: float = 3.0
@@ -100,6 +101,14 @@ class Config:
   @property
   def num_minibatches(self) -> int:
     return self.horizon // self.minibatch_size
+
+  @property
+  def search(self) -> SearchConfig:
+    """The tree search's settings: this config's fields of the same names. Raises ConfigError."""
+    try:
+      return SearchConfig(**{name: getattr(self, name) for name in SearchConfig.field_names()})
+    except SearchConfigError as e:
+      raise ConfigError(e.reason) from None
 
   def to_dict(self) -> dict[str, Any]:
     return dataclasses.asdict(self)
@@ -222,16 +231,6 @@ def load_file(path: str) -> dict[str, Any]:
   return data
 
 
-_CHOICES = {
-    "temperature_mode": ("threshold", "softmax", "greedy"),
-    "state_storage": ("edges", "nodes"),
-    "prior": ("density", "uniform"),
-    "expand": ("all", "lazy"),
-    "q_transform": ("none", "minmax"),
-    "sigma_target": ("visits", "smoothed", "unbiased", "policy"),
-}
-
-
 def validate(c: Config) -> None:
   """Raises ConfigError (one line) for any impossible or out-of-range setting."""
   envs.check_name(c.env)
@@ -243,25 +242,17 @@ def validate(c: Config) -> None:
   for name in ("total_steps", "num_envs", "unroll_length", "episode_length", "num_epochs",
                "minibatch_size", "num_seeds", "num_eval_envs", "checkpoint_every", "max_to_keep"):
     need(getattr(c, name) > 0, f"{name} must be positive, got {getattr(c, name)}")
-  need(c.num_simulations >= 1, f"num_simulations (S) must be >= 1, got {c.num_simulations}")
-  need(c.num_actions >= 1, f"num_actions (K) must be >= 1, got {c.num_actions}")
   need(0.0 <= c.switch_ratio <= 1.0, f"switch_ratio (rho) must be in [0, 1], got {c.switch_ratio}")
   need(c.horizon % c.minibatch_size == 0,
        f"minibatch_size {c.minibatch_size} must divide the horizon num_envs*unroll_length "
        f"= {c.horizon}")
   need(c.num_iterations >= 1,
        f"total_steps {c.total_steps} is less than one iteration ({c.horizon} steps)")
-  need(c.parallel_simulations >= 1 and c.num_simulations % c.parallel_simulations == 0,
-       f"parallel_simulations {c.parallel_simulations} must divide num_simulations "
-       f"{c.num_simulations}")
   need(0.0 < c.discount <= 1.0, f"discount must be in (0, 1], got {c.discount}")
   need(0.0 <= c.gae_lambda <= 1.0, f"gae_lambda must be in [0, 1], got {c.gae_lambda}")
   need(c.learning_rate > 0, f"learning_rate must be positive, got {c.learning_rate}")
   need(c.tpo_learning_rate > 0, f"tpo_learning_rate must be positive, got {c.tpo_learning_rate}")
   need(c.reward_clip > 0, f"reward_clip must be positive, got {c.reward_clip}")
-  need(c.dirichlet_alpha > 0, f"dirichlet_alpha must be positive, got {c.dirichlet_alpha}")
-  need(0.0 <= c.dirichlet_weight <= 1.0,
-       f"dirichlet_weight must be in [0, 1], got {c.dirichlet_weight}")
   need(c.replay_iterations >= 0, f"replay_iterations must be >= 0, got {c.replay_iterations}")
   need(c.num_evals >= 0, f"num_evals must be >= 0, got {c.num_evals}")
   need(c.num_devices >= 0, f"num_devices must be >= 0 (0: all devices), got {c.num_devices}")
@@ -269,9 +260,6 @@ def validate(c: Config) -> None:
        f"num_envs {c.num_envs} must be divisible by num_devices {c.num_devices}")
   need(len(c.hidden_sizes) >= 1 and all(h > 0 for h in c.hidden_sizes),
        f"hidden_sizes must be positive widths, got {c.hidden_sizes}")
-  for name, choices in _CHOICES.items():
-    need(getattr(c, name) in choices,
-         f"{name} must be one of {', '.join(choices)}, got {getattr(c, name)!r}")
   # Optimisation and losses.
   need(c.seed >= 0, f"seed must be >= 0, got {c.seed}")
   need(c.max_grad_norm > 0, f"max_grad_norm must be positive, got {c.max_grad_norm}")
@@ -279,15 +267,9 @@ def validate(c: Config) -> None:
   need(c.value_coef >= 0, f"value_coef (c1) must be >= 0, got {c.value_coef}")
   need(c.init_std > 0, f"init_std must be positive, got {c.init_std}")
   need(c.sigma_coef >= 0, f"sigma_coef (c2) must be >= 0, got {c.sigma_coef}")
-  # Tree search: the same ranges search.SearchConfig enforces, checked here for every mode so
-  # that a bad value never reaches a compile (or, in pair mode, the end of the PPO branch).
-  need(c.c_puct >= 0, f"c_puct must be >= 0, got {c.c_puct}")
-  need(c.virtual_loss >= 0, f"virtual_loss must be >= 0, got {c.virtual_loss}")
-  if c.temperature_mode == "softmax":
-    need(c.temperature > 0, f"temperature must be > 0 with temperature_mode softmax, got "
-         f"{c.temperature}")
-  else:
-    need(c.temperature >= 0, f"temperature must be >= 0, got {c.temperature}")
+  # Tree search: through SearchConfig's own rules, in every mode, so that a bad value never
+  # reaches a compile (or, in pair mode, the end of the PPO branch).
+  c.search  # noqa: B018  (raises ConfigError)
   for name, value in dataclasses.asdict(c).items():
     if isinstance(value, float) and not math.isfinite(value):
       raise ConfigError(f"{name} must be a finite number, got {value}")

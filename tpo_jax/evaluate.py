@@ -135,14 +135,9 @@ def policy_actor(agent: Agent) -> ActFn:
 
 def search_config(agent: Agent, overrides: dict):
   """The SearchConfig of the saved config with `overrides` (Config field names) applied."""
-  from tpo_jax import train_step
-
   config = dataclasses.replace(agent.config, **overrides)
-  config_lib.validate(config)
-  try:
-    return train_step.search_config(config)
-  except ValueError as e:  # SearchConfig's own checks
-    raise config_lib.ConfigError(str(e)) from None
+  config_lib.validate(config)  # SearchConfig's rules included: one ConfigError line
+  return config.search
 
 
 def search_actor(agent: Agent, env, config) -> ActFn:

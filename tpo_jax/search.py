@@ -20,7 +20,6 @@ A action dims, O observation size.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from collections.abc import Callable
 
@@ -33,92 +32,14 @@ from tpo_jax import networks as networks_lib
 from tpo_jax import normalizer
 from tpo_jax import tree as tree_lib
 from tpo_jax.envs import Env, EnvState
+from tpo_jax.search_config import SearchConfig  # re-exported: search.SearchConfig
 from tpo_jax.tree import Expansion, Tree
 
 PolicyFn = Callable[[jax.Array], tuple[jax.Array, jax.Array]]  # obs [..., O] -> mean, std [..., A]
 ValueFn = Callable[[jax.Array], jax.Array]  # obs [..., O] -> value [...]
 StepFn = Callable[[EnvState, jax.Array], EnvState]  # one unbatched env step
 
-_PRIORS = ("density", "uniform")
-_EXPANDS = ("all", "lazy")
-_STORAGES = ("edges", "nodes")
-_TEMPERATURE_MODES = ("threshold", "softmax", "greedy")
-
-
-@dataclasses.dataclass(frozen=True)
-class SearchConfig:
-  """Search settings; defaults are the paper's Table 2. Hashable, so usable as a static arg."""
-
-  num_simulations: int = 32  # S per decision
-  num_actions: int = 32  # K children sampled per node
-  c_puct: float = 3.0  # exploration constant of Eq. (1)
-  dirichlet_alpha: float = 1.75  # root noise eta ~ Dir(alpha)
-  dirichlet_weight: float = 0.5  # omega: root prior = (1 - omega) * p + omega * eta
-  discount: float = 0.99  # gamma of Eq. (2)
-  prior: str = "density"  # "density": softmax of log pi(a_k|s) over K; "uniform": 1/K
-  expand: str = "all"  # "all": step the K children at expansion; "lazy": step an edge on entry
-  state_storage: str = "edges"  # "edges": keep children states; "nodes": keep node states only
-  parallel_simulations: int = 1  # P leaves per round (virtual loss); 1 is paper-exact
-  virtual_loss: float = 1.0  # pending visits per in-flight simulation (P > 1 only)
-  temperature: float = 5.0  # tau: a move count for "threshold", a temperature for "softmax"
-  temperature_mode: str = "threshold"  # how the played action is chosen from the visits
-  q_transform: str = "none"  # "none": raw Q in PUCT (paper); "minmax": the tree's [0, 1] (MuZero)
-  sigma_target: str = "visits"  # definition of sigma_TS (tree.root_statistics)
-  clip_targets: bool = False  # mu_TS of the played (clipped to [-1, 1]) actions
-
-  def __post_init__(self):
-    def check(ok, message):
-      if not ok:
-        raise ValueError(f"SearchConfig: {message}")
-
-    check(self.num_simulations >= 1, f"num_simulations must be >= 1, got {self.num_simulations}")
-    check(self.num_actions >= 1, f"num_actions must be >= 1, got {self.num_actions}")
-    check(self.parallel_simulations >= 1, "parallel_simulations must be >= 1")
-    check(
-        self.num_simulations % self.parallel_simulations == 0,
-        f"num_simulations ({self.num_simulations}) must be a multiple of parallel_simulations "
-        f"({self.parallel_simulations})",
-    )
-    check(self.c_puct >= 0, f"c_puct must be >= 0, got {self.c_puct}")
-    check(self.dirichlet_alpha > 0, f"dirichlet_alpha must be > 0, got {self.dirichlet_alpha}")
-    check(0 <= self.dirichlet_weight <= 1, "dirichlet_weight must be in [0, 1]")
-    check(0 <= self.discount <= 1, f"discount must be in [0, 1], got {self.discount}")
-    check(self.virtual_loss >= 0, f"virtual_loss must be >= 0, got {self.virtual_loss}")
-    for name, valid in (
-        ("prior", _PRIORS),
-        ("expand", _EXPANDS),
-        ("state_storage", _STORAGES),
-        ("temperature_mode", _TEMPERATURE_MODES),
-        ("q_transform", tree_lib.Q_TRANSFORMS),
-        ("sigma_target", tree_lib.SIGMA_TARGETS),
-    ):
-      value = getattr(self, name)
-      check(value in valid, f"unknown {name} {value!r}; valid: {', '.join(valid)}")
-    if self.temperature_mode == "softmax":
-      check(self.temperature > 0, "temperature must be > 0 for temperature_mode='softmax'")
-    else:
-      check(self.temperature >= 0, f"temperature must be >= 0, got {self.temperature}")
-
-  @property
-  def num_nodes(self) -> int:
-    return self.num_simulations + 1
-
-  @property
-  def num_rounds(self) -> int:
-    return self.num_simulations // self.parallel_simulations
-
-  @property
-  def lazy(self) -> bool:
-    return self.expand == "lazy"
-
-  @property
-  def minmax(self) -> bool:
-    return self.q_transform == "minmax"
-
-  @property
-  def stores_children(self) -> bool:
-    """Whether the tree keeps every stepped child's state (else one state per node)."""
-    return self.expand == "all" and self.state_storage == "edges"
+__all__ = ["SearchConfig", "SearchOutput", "make_search_fn", "search"]
 
 
 @struct.dataclass

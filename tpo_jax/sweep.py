@@ -41,16 +41,18 @@ from tpo_jax import config as config_lib
 from tpo_jax import envs as envs_lib
 from tpo_jax import report as report_lib
 from tpo_jax import train as train_lib
+from tpo_jax.search_config import SearchConfig
 
 SPEC_KEYS = ("name", "description", "envs", "seeds", "preset", "mode", "overrides", "axes",
              "vmap_seeds")
 # Fields the sweep itself sets, or that only the spec's own keys may set.
 _RESERVED = {"env": "envs", "seed": "seeds", "num_seeds": "vmap_seeds", "preset": "preset",
              "run_dir": "--out"}
-# Fields that only act in the TPO phase: an axis over one of them in mode ppo does nothing.
+# Fields that only act in the TPO phase: an axis over one of them in mode ppo does nothing. The
+# search's come from SearchConfig (discount acts in PPO too).
 TPO_FIELDS = ("switch_ratio", "sigma_coef", "log_sigma_loss", "replay_iterations",
-              "num_simulations", "num_actions", "c_puct", "dirichlet_alpha", "dirichlet_weight",
-              "temperature", "temperature_mode", "prior", "expand", "parallel_simulations")
+              "tpo_learning_rate") + tuple(
+                  name for name in SearchConfig.field_names() if name != "discount")
 
 # Wall-clock of one batched MJX env step on one H100, in ms, for --dry-run's estimate. MJX's
 # batched step is launch-bound: about the same for 1 or a few thousand envs, so a search step of
@@ -317,18 +319,14 @@ def _write_record(run: Run, spec_name: str) -> None:
 def estimate(config: config_lib.Config, mode: str) -> Cost:
   """Env steps (the search's included) and wall-clock from `MS_PER_BATCHED_STEP`.
 
-  A TPO decision calls the env 1 + S/P times with expand="all" (the root's K children, then one
-  B x P x K call per round of P simulations) and S/P times with "lazy" (one B x P call per
-  round), plus the real step. SGD, compiles and the host loop are not counted.
+  A TPO decision steps `SearchConfig.env_steps` states in `SearchConfig.env_calls` batched calls
+  (the account bench_search.py uses too), plus the real step. SGD, compiles and the host loop are
+  not counted.
   """
   n, switch = config.num_iterations, config.switch_iteration
   ppo_its, tpo_its = {"pair": (n, n - switch), "tpo": (switch, n - switch), "ppo": (n, 0)}[mode]
-  rounds = config.num_simulations // config.parallel_simulations
-  if config.expand == "all":
-    search_per_decision, calls_per_decision = config.num_actions * (1 + config.num_simulations), (
-        1 + rounds)
-  else:
-    search_per_decision, calls_per_decision = config.num_simulations, rounds
+  search = config.search
+  search_per_decision, calls_per_decision = search.env_steps(), search.env_calls
   steps_per_it = config.horizon * config.num_seeds
   evals = config.num_evals * (2 if mode == "pair" else 1)  # pair: at most, in both branches
   batched = (ppo_its * config.unroll_length + tpo_its * config.unroll_length *

@@ -104,29 +104,6 @@ def make_networks(config: config_lib.Config, env: envs_lib.Env) -> networks_lib.
   )
 
 
-def search_config(config: config_lib.Config):
-  from tpo_jax import search as search_lib
-
-  return search_lib.SearchConfig(
-      num_simulations=config.num_simulations,
-      num_actions=config.num_actions,
-      c_puct=config.c_puct,
-      dirichlet_alpha=config.dirichlet_alpha,
-      dirichlet_weight=config.dirichlet_weight,
-      discount=config.discount,
-      prior=config.prior,
-      expand=config.expand,
-      parallel_simulations=config.parallel_simulations,
-      virtual_loss=config.virtual_loss,
-      state_storage=config.state_storage,
-      temperature=config.temperature,
-      temperature_mode=config.temperature_mode,
-      q_transform=config.q_transform,
-      sigma_target=config.sigma_target,
-      clip_targets=config.clip_targets,
-  )
-
-
 def _global_norm(tree) -> jax.Array:
   return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(tree)))
 
@@ -328,7 +305,7 @@ def make_train_step(
   if "tpo" in phases:
     from tpo_jax import search as search_lib  # a pure-PPO program never builds the search
 
-    search_fn = search_lib.make_search_fn(env, networks, search_config(config))
+    search_fn = search_lib.make_search_fn(env, networks, config.search)
     tpo_optimizer = make_optimizer(config, config.tpo_learning_rate)
     branches["tpo"] = functools.partial(
         tpo_iteration, config, env, networks, tpo_optimizer, search_fn)

@@ -130,9 +130,6 @@ def qvalues(tree: Tree, node: jax.Array, lazy: bool) -> jax.Array:
   return q
 
 
-Q_TRANSFORMS = ("none", "minmax")
-
-
 def q_bounds(tree: Tree, lazy: bool) -> tuple[jax.Array, jax.Array]:
   """MuZero's min-max statistics: the least and greatest Q (Eq. 2) over every known edge.
 
@@ -352,9 +349,6 @@ def set_edges(tree: Tree, node, action, reward, discount, value, done, apply) ->
       children_values=put(tree.children_values, value),
       children_done=put(tree.children_done, done),
   )
-
-
-SIGMA_TARGETS = ("visits", "smoothed", "unbiased", "policy")
 
 
 def root_statistics(
