@@ -50,7 +50,10 @@ def test_round_trip_restores_the_full_state(tmp_path):
   ck.close()
   fresh = jax.jit(init_fn)(jax.random.PRNGKey(7))
   restored, meta = checkpoint.restore(str(tmp_path), fresh, _meta(c, env))
-  assert meta["iteration"] if "iteration" in meta else True
+  # The metadata comes back as saved, plus the step and format the Checkpointer adds.
+  assert meta["step"] == 1 and meta["format_version"] == checkpoint.FORMAT_VERSION
+  assert config_lib.from_dict(meta["config"]) == c
+  assert {k: meta[k] for k in _meta(c, env)} == json.loads(json.dumps(_meta(c, env)))
   for a, b in zip(jax.tree.leaves(restored), jax.tree.leaves(state), strict=True):
     np.testing.assert_array_equal(a, b)  # params, Adam moments, normaliser, envs, key, counters
 
@@ -68,6 +71,16 @@ def test_load_policy_from_the_directory_alone(tmp_path):
 
   want, _ = nets.policy(state.params, normalizer.normalize(state.obs_stats, obs))
   np.testing.assert_allclose(policy_fn(obs), want, rtol=1e-6)
+
+
+def test_load_policy_checks_the_parameter_shapes(tmp_path):
+  """The one loader (load_agent, behind load_policy and the evaluate CLI) checks shapes."""
+  c, env, _, state = _state_and_config()
+  ck = checkpoint.Checkpointer(str(tmp_path / "checkpoints"))
+  ck.save(1, state, {**_meta(c, env), "config": {**c.to_dict(), "hidden_sizes": [32, 32]}})
+  ck.close()
+  with pytest.raises(checkpoint.CheckpointError, match="do not match the sizes of its config"):
+    checkpoint.load_policy(str(tmp_path))
 
 
 def test_restore_refuses_missing_corrupt_and_mismatched(tmp_path):
@@ -97,6 +110,31 @@ def test_restore_refuses_missing_corrupt_and_mismatched(tmp_path):
   os.remove(tmp_path / "checkpoints" / "1" / "commit_success.txt")
   with pytest.raises(checkpoint.CheckpointError, match="no complete checkpoint"):
     checkpoint.read_meta(str(tmp_path))
+
+
+def test_orbax_errors_keep_their_cause_on_one_line(tmp_path, monkeypatch):
+  c, env, _, state = _state_and_config()
+  ck = checkpoint.Checkpointer(str(tmp_path / "checkpoints"))
+  ck.save(1, state, {**_meta(c, env), "config": c.to_dict()})
+  ck.close()
+
+  original = checkpoint.ocp.CheckpointManager.restore
+  broken_items = set()
+
+  def broken(self, step, args=None, **kwargs):
+    if broken_items & set(args.keys()):
+      raise ValueError("tensorstore: chunk 0 is unreadable\nsecond line")
+    return original(self, step, args=args, **kwargs)
+
+  monkeypatch.setattr(checkpoint.ocp.CheckpointManager, "restore", broken)
+  for items, load in (({"meta"}, checkpoint.read_meta), ({"state"}, checkpoint.restore_raw),
+                      ({"state"}, checkpoint.load_policy),
+                      ({"state"}, lambda p: checkpoint.restore(p, state, _meta(c, env)))):
+    broken_items.clear()
+    broken_items.update(items)
+    with pytest.raises(checkpoint.CheckpointError) as e:
+      load(str(tmp_path))
+    assert str(e.value).endswith("(ValueError: tensorstore: chunk 0 is unreadable)"), str(e.value)
 
 
 def test_existing_run_dir_is_never_reused_silently(tmp_path):

@@ -72,6 +72,30 @@ def test_both_modes_write_the_statistics(point_run, tmp_path, capsys):
   assert report["policy"]["return_std"] == pytest.approx(float(expected["eval/return_std"]), 1e-4)
 
 
+class _Exploding(envs.PointEnv):
+  """The point env whose physics blow up (NaN observation) at step 3 of every episode."""
+
+  def step(self, state, action):
+    stepped = super().step(state, action)
+    broken = stepped.time >= 3
+    return stepped.replace(obs=jax.numpy.where(broken, jax.numpy.nan, stepped.obs),
+                           reward=jax.numpy.where(broken, jax.numpy.nan, 1.0))
+
+
+def test_training_and_cli_evaluation_share_one_loop_that_ends_on_broken_physics():
+  """rollout.evaluate (training) and evaluate.run_episodes (the CLI) are one loop: an episode
+  ends at its first non-finite step, counted with zero reward, in both."""
+  env = _Exploding(action_size=2, episode_length=10)
+  act = lambda key, state: jax.numpy.zeros((state.obs.shape[0], 2))
+  key = jax.random.PRNGKey(0)
+  total, length, _ = jax.jit(lambda k: evaluate.run_episodes(env, act, k, num_envs=3))(key)
+  np.testing.assert_array_equal(total, [2.0, 2.0, 2.0])
+  np.testing.assert_array_equal(length, [3.0, 3.0, 3.0])
+  metrics = jax.jit(lambda k: rollout.evaluate(
+      env, lambda k, obs, s: (act(k, s), {}), normalizer.init(env.observation_size), k, 3))(key)
+  assert float(metrics["eval/return"]) == 2.0 and float(metrics["eval/episode_length"]) == 3.0
+
+
 def test_search_overrides_and_improves_on_the_policy_mean(point_run, tmp_path, capsys):
   # After 3 PPO iterations the mean barely moves the point (about -16 a 50-step episode); a
   # search of 16 simulations over 8 sampled actions, scored by the real rewards, steers it home.

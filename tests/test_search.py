@@ -19,8 +19,9 @@ import numpy as np
 import pytest
 
 from tests import reference_mcts
-from tpo_jax import envs, networks, normalizer
+from tpo_jax import envs, networks, normalizer, search_config
 from tpo_jax import search as search_lib
+from tpo_jax import tree as tree_lib
 from tpo_jax.search import SearchConfig
 from tpo_jax.tree import Tree
 
@@ -347,6 +348,16 @@ def test_env_step_account_matches_the_search(expand, storage, steps, calls, monk
   round_states = counter["states"] - 3 * 4 * root_calls
   assert root_calls + rounds * round_calls == calls == config.env_calls
   assert 3 * 4 * root_calls + rounds * round_states == steps == config.env_steps(3)
+
+
+def test_every_named_variant_is_a_function():
+  """SearchConfig's choices and the functions search.variant binds name the same variants."""
+  assert tuple(search_lib.PRIOR_FNS) == search_config.PRIORS
+  assert tuple(tree_lib.Q_TRANSFORM_FNS) == search_config.Q_TRANSFORMS
+  for expand in search_config.EXPANDS:
+    v = search_lib.variant(SearchConfig(expand=expand, q_transform="minmax", prior="uniform"))
+    assert v.edges is (tree_lib.LAZY if expand == "lazy" else tree_lib.EAGER)
+    assert v.q_transform is tree_lib.q_minmax and v.priors is search_lib.uniform_priors
 
 
 def test_config_defaults_are_table_2():

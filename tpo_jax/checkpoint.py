@@ -18,6 +18,7 @@ previous one.
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import json
 import logging
@@ -31,6 +32,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
+
+from tpo_jax import config as config_lib
+from tpo_jax import networks as networks_lib
+from tpo_jax import normalizer
 
 FORMAT_VERSION = 1
 MANIFEST = "files.json"  # beside state/ and meta/ in each step folder
@@ -252,7 +257,7 @@ def read_meta(path: str) -> tuple[str, int, dict]:
     manager.close()
   except Exception as e:  # orbax raises many kinds on a damaged folder
     raise CheckpointError(f"checkpoint {step_dir} is corrupt: cannot read its metadata "
-                          f"({type(e).__name__})") from None
+                          f"({_reason(e)})") from None
   if not isinstance(meta, dict) or "config" not in meta:
     raise CheckpointError(f"checkpoint {step_dir} has no config in its metadata")
   return directory, step, meta
@@ -283,7 +288,7 @@ def restore(path: str, target: Any, expected: dict) -> tuple[Any, dict]:
     manager.close()
   except Exception as e:
     raise CheckpointError(f"checkpoint {directory}/{step} is corrupt or does not match this "
-                          f"program's state ({type(e).__name__})") from None
+                          f"program's state ({_reason(e)})") from None
   # Zero-size leaves were stored as one element; give them back their real (empty) shape.
   state = jax.tree.map(lambda r, t: jnp.zeros(t.shape, t.dtype) if np.size(t) == 0 else r,
                        state, target)
@@ -323,34 +328,78 @@ def restore_raw(path: str) -> tuple[dict, dict]:
     manager.close()
   except Exception as e:
     raise CheckpointError(
-        f"checkpoint {directory}/{step} is corrupt ({type(e).__name__})") from None
+        f"checkpoint {directory}/{step} is corrupt ({_reason(e)})") from None
   return state, meta
+
+
+@dataclasses.dataclass(frozen=True)
+class Agent:
+  """A trained agent rebuilt from one checkpoint."""
+
+  config: config_lib.Config
+  networks: networks_lib.Networks
+  params: networks_lib.Params
+  obs_stats: normalizer.RunningStats
+  meta: dict  # the checkpoint's metadata
+  checkpoint: str  # the step's folder
+  step: int
+
+
+def load_agent(path: str) -> Agent:
+  """Rebuilds config, networks, parameters and normaliser from a run, checkpoints or step folder.
+
+  The one checkpoint -> agent loader (`load_policy` and the evaluate CLI). Raises CheckpointError
+  (one line) for anything unusable: missing, incomplete, corrupt, or not holding a policy of the
+  sizes its config names. A vmapped-seeds run gives its first seed.
+  """
+  directory, step, _ = read_meta(path)
+  where = os.path.join(directory, str(step))
+  raw, meta = restore_raw(where)
+  try:
+    config = config_lib.from_dict(meta["config"])
+  except (KeyError, TypeError):
+    raise CheckpointError(f"checkpoint {where} holds no config") from None
+  except config_lib.ConfigError as e:
+    raise CheckpointError(f"checkpoint {where} has an unusable config: {e}") from None
+  try:
+    sizes = int(meta["observation_size"]), int(meta["action_size"])
+    params = networks_lib.Params(policy=raw["params"]["policy"], value=raw["params"]["value"])
+    stats = normalizer.RunningStats(**raw["obs_stats"])
+  except (KeyError, TypeError, ValueError):
+    raise CheckpointError(f"checkpoint {where} holds no policy (parameters, normaliser or sizes "
+                          f"missing)") from None
+  networks = networks_lib.make_networks(*sizes, config.hidden_sizes, config.init_std)
+  if config.num_seeds > 1:  # a vmapped-seeds run: take the first seed
+    params, stats = jax.tree.map(lambda x: x[0], (params, stats))
+  expected = jax.eval_shape(networks.init, jax.random.PRNGKey(0))
+  shapes = lambda tree: sorted((jax.tree_util.keystr(k), np.shape(x))
+                               for k, x in jax.tree_util.tree_leaves_with_path(tree))
+  if shapes(expected) != shapes(params):
+    raise CheckpointError(f"checkpoint {where}: its network parameters do not match the sizes "
+                          f"of its config")
+  return Agent(config, networks, params, stats, meta, where, step)
+
+
+def make_policy(agent: Agent, deterministic: bool = True):
+  """policy_fn(obs [..., O], key=None) -> action [..., A]: brax's make_inference_fn.
+
+  The mean (or, not `deterministic`, a sample: it needs a key) of the Gaussian policy on the
+  observation normalised with the saved statistics, in the normalised action box.
+  """
+
+  def policy_fn(obs, key=None):
+    mean, std = agent.networks.policy(agent.params, normalizer.normalize(agent.obs_stats, obs))
+    if deterministic:
+      return mean
+    return networks_lib.sample_action(key, mean, std)
+
+  return policy_fn
 
 
 def load_policy(path: str, deterministic: bool = True):
   """Rebuilds a policy from a checkpoint directory alone (its saved config names the sizes).
 
-  Returns (policy_fn, config) where policy_fn(obs [..., O], key=None) -> action [..., A] in the
-  normalised action box, using the saved observation normaliser. Sampling needs a key when
-  `deterministic` is False.
+  Returns (policy_fn, config): `make_policy` of `load_agent(path)`.
   """
-  from tpo_jax import config as config_lib
-  from tpo_jax import networks as networks_lib
-  from tpo_jax import normalizer
-
-  raw, meta = restore_raw(path)
-  config = config_lib.from_dict(meta["config"])
-  networks = networks_lib.make_networks(
-      meta["observation_size"], meta["action_size"], config.hidden_sizes, config.init_std)
-  params = networks_lib.Params(policy=raw["params"]["policy"], value=raw["params"]["value"])
-  stats = normalizer.RunningStats(**raw["obs_stats"])
-  if config.num_seeds > 1:  # a vmapped-seeds run: take the first seed
-    params, stats = jax.tree.map(lambda x: x[0], (params, stats))
-
-  def policy_fn(obs, key=None):
-    mean, std = networks.policy(params, normalizer.normalize(stats, obs))
-    if deterministic:
-      return mean
-    return networks_lib.sample_action(key, mean, std)
-
-  return policy_fn, config
+  agent = load_agent(path)
+  return make_policy(agent, deterministic), agent.config

@@ -40,6 +40,7 @@ from tpo_jax import checkpoint as checkpoint_lib
 from tpo_jax import cli
 from tpo_jax import config as config_lib
 from tpo_jax import render as render_lib
+from tpo_jax import rollout as rollout_lib
 
 MODES = ("policy", "search", "both")
 ACTORS = ("policy", "search")
@@ -53,59 +54,8 @@ ActFn = Callable[[Any, Any], Any]  # (key, env_state [B]) -> action [B, A]
 CheckpointError = checkpoint_lib.CheckpointError
 
 
-@dataclasses.dataclass(frozen=True)
-class Agent:
-  """A trained agent rebuilt from one checkpoint."""
-
-  config: config_lib.Config
-  networks: Any  # networks.Networks
-  params: Any  # networks.Params
-  obs_stats: Any  # normalizer.RunningStats
-  meta: dict  # the checkpoint's metadata
-  checkpoint: str  # the step's folder
-  step: int
-
-
-# ------------------------------------------------------------------------------------------------
-# Loading.
-
-
-def load_agent(path: str) -> Agent:
-  """Rebuilds config, networks, parameters and normaliser from a run, checkpoints or step folder.
-
-  Raises CheckpointError (one line) for anything unusable: missing, incomplete, corrupt, or not
-  holding a policy of the sizes its config names.
-  """
-  import jax
-  import numpy as np
-
-  from tpo_jax import networks as networks_lib
-  from tpo_jax import normalizer
-
-  directory, step, _ = checkpoint_lib.read_meta(path)
-  where = os.path.join(directory, str(step))
-  raw, meta = checkpoint_lib.restore_raw(where)
-  try:
-    config = config_lib.from_dict(meta["config"])
-  except config_lib.ConfigError as e:
-    raise CheckpointError(f"checkpoint {where} has an unusable config: {e}") from None
-  try:
-    sizes = int(meta["observation_size"]), int(meta["action_size"])
-    params = networks_lib.Params(policy=raw["params"]["policy"], value=raw["params"]["value"])
-    stats = normalizer.RunningStats(**raw["obs_stats"])
-  except (KeyError, TypeError, ValueError):
-    raise CheckpointError(f"checkpoint {where} holds no policy (parameters, normaliser or sizes "
-                          f"missing)") from None
-  networks = networks_lib.make_networks(*sizes, config.hidden_sizes, config.init_std)
-  if config.num_seeds > 1:  # a vmapped-seeds run: take the first seed
-    params, stats = jax.tree.map(lambda x: x[0], (params, stats))
-  expected = jax.eval_shape(networks.init, jax.random.PRNGKey(0))
-  shapes = lambda tree: sorted((jax.tree_util.keystr(k), np.shape(x))
-                               for k, x in jax.tree_util.tree_leaves_with_path(tree))
-  if shapes(expected) != shapes(params):
-    raise CheckpointError(f"checkpoint {where}: its network parameters do not match the sizes "
-                          f"of its config")
-  return Agent(config, networks, params, stats, meta, where, step)
+Agent = checkpoint_lib.Agent
+load_agent = checkpoint_lib.load_agent  # the one checkpoint -> agent loader (shapes checked)
 
 
 def _check_env(agent: Agent, env) -> None:
@@ -121,14 +71,12 @@ def _check_env(agent: Agent, env) -> None:
 
 
 def policy_actor(agent: Agent) -> ActFn:
-  """The policy mean on the normalised observation (what `checkpoint.load_policy` plays)."""
-  from tpo_jax import normalizer
+  """The policy mean on the normalised observation: `checkpoint.make_policy`, as load_policy."""
+  policy_fn = checkpoint_lib.make_policy(agent, deterministic=True)
 
   def act(key, env_state):
     del key
-    mean, _ = agent.networks.policy(agent.params,
-                                    normalizer.normalize(agent.obs_stats, env_state.obs))
-    return mean
+    return policy_fn(env_state.obs)
 
   return act
 
@@ -153,53 +101,9 @@ def search_actor(agent: Agent, env, config) -> ActFn:
 
 
 def run_episodes(env, act_fn: ActFn, key, num_envs: int, record: bool = False):
-  """Plays one episode in each of `num_envs` fresh envs, until all have ended or hit the limit.
-
-  Pure and jittable. An env's episode ends at its first `done` (termination or time limit) or at
-  its first non-finite observation or reward (MJX can blow up), whose step is counted with zero
-  reward. The loop stops as soon as every episode has ended.
-
-  Args:
-    act_fn: (key, env_state [B]) -> action [B, A].
-    key: reset keys are `split(split(key)[0], num_envs)`, as in `rollout.evaluate`.
-    record: also keep env 0's drawable states (`render.Frames`).
-  Returns:
-    (returns [B], lengths [B], frames): frames are [episode_length + 1, ...] from env 0's reset on
-    (only the first lengths[0] + 1 mean anything), or None without `record`.
-  """
-  import jax
-  import jax.numpy as jnp
-
-  key_reset, key_steps = jax.random.split(key)
-  state = jax.vmap(env.reset)(jax.random.split(key_reset, num_envs))
-  step_fn = jax.vmap(env.step)
-  horizon = env.episode_length
-  frames = None
-  if record:
-    first = render_lib.frame_of(jax.tree.map(lambda x: x[0], state))
-    frames = jax.tree.map(
-        lambda x: jnp.zeros((horizon + 1,) + x.shape, x.dtype).at[0].set(x), first)
-
-  def running(carry):
-    t, _, _, _, alive, _ = carry
-    return (t < horizon) & jnp.any(alive > 0)
-
-  def one_step(carry):
-    t, state, total, length, alive, frames = carry
-    state = step_fn(state, act_fn(jax.random.fold_in(key_steps, t), state))
-    finite = jnp.all(jnp.isfinite(state.obs), axis=-1) & jnp.isfinite(state.reward)
-    total = total + alive * jnp.where(finite, state.reward, 0.0)
-    length = length + alive
-    alive = alive * (1.0 - state.done) * finite
-    if record:
-      now = render_lib.frame_of(jax.tree.map(lambda x: x[0], state))
-      frames = jax.tree.map(lambda buf, x: buf.at[t + 1].set(x), frames, now)
-    return t + 1, state, total, length, alive, frames
-
-  zeros = jnp.zeros((num_envs,), jnp.float32)
-  carry = (jnp.zeros((), jnp.int32), state, zeros, zeros, jnp.ones_like(zeros), frames)
-  _, _, total, length, _, frames = jax.lax.while_loop(running, one_step, carry)
-  return total, length, frames
+  """`rollout.run_episodes` (the one evaluation loop), recording env 0's frames with `record`."""
+  return rollout_lib.run_episodes(env, act_fn, key, num_envs,
+                                  render_lib.frame_of if record else None)
 
 
 def _first(count: int, x) -> Any:

@@ -8,6 +8,7 @@ Letters: T time, B envs, A action dims, M minibatch.
 
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -34,6 +35,8 @@ def gae(
   Args: all [T, B]. `terminated`/`done` are 0/1 floats; done = terminated or truncated.
   Returns: (advantages [T, B], value targets [T, B] = advantages + values).
   """
+  chex.assert_rank(rewards, 2)
+  chex.assert_equal_shape([rewards, values, next_values, terminated, done])
   deltas = rewards + discount * (1.0 - terminated) * next_values - values
 
   def backward(carry, x):
@@ -54,6 +57,7 @@ def clipped_value_error(
 
   V^CLIP = V_old + clip(V - V_old, -ε, ε).
   """
+  chex.assert_equal_shape([values, old_values, targets])
   clipped = old_values + jnp.clip(values - old_values, -clip_eps, clip_eps)
   return jnp.maximum(jnp.square(clipped - targets), jnp.square(values - targets))
 
@@ -77,6 +81,9 @@ def ppo_loss(
     normalize_advantages: bool = True,
 ) -> tuple[jax.Array, dict]:
   """Eq. (7): L^CLIP + c1 L^VF. L^CLIP = E[max(-τ A, -clip(τ, 1-ε, 1+ε) A)], τ = π/π_old."""
+  m = batch.obs.shape[0]
+  chex.assert_shape(batch.action, (m, None))
+  chex.assert_shape([batch.log_prob, batch.value, batch.advantage, batch.target], (m,))
   mean, std = networks.policy(params, batch.obs)
   log_prob = networks_lib.gaussian_log_prob(mean, std, batch.action)
   ratio = jnp.exp(log_prob - batch.log_prob)
@@ -121,6 +128,7 @@ def tpo_policy_loss(
   With `log_sigma` the second term compares log σ instead (scale-free, and it cannot push σ_θ
   through zero); see docs/fidelity.md for the default.
   """
+  chex.assert_equal_shape([mean, std, mu_ts, sigma_ts])
   mean_term = jnp.sum(jnp.square(mu_ts - mean), axis=-1)
   if log_sigma:
     sigma_term = jnp.sum(jnp.square(jnp.log(sigma_ts) - jnp.log(std)), axis=-1)
@@ -140,6 +148,9 @@ def tpo_loss(
     min_sigma: float = 1e-3,
 ) -> tuple[jax.Array, dict]:
   """Eq. (9): L^PF + c3 L^VF, weighted over the valid samples of the replay buffer."""
+  m = batch.obs.shape[0]
+  chex.assert_shape([batch.mu, batch.sigma], (m, None))
+  chex.assert_shape([batch.value, batch.target, batch.weight], (m,))
   mean, std = networks.policy(params, batch.obs)
   sigma_ts = jnp.maximum(batch.sigma, min_sigma)
   per_sample = tpo_policy_loss(mean, std, batch.mu, sigma_ts, sigma_coef, log_sigma)

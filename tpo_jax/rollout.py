@@ -20,6 +20,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+import chex
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -134,6 +135,7 @@ def rollout(
     state, episodes, nonfinite = carry
     obs = normalizer.normalize(obs_stats, state.obs)
     action, extras = act_fn(key_step, obs, state)
+    chex.assert_shape(action, (num_envs, env.action_size))
     stepped = step_fn(state, action)
     ok = jnp.all(jnp.isfinite(stepped.obs), axis=-1) & jnp.isfinite(stepped.reward)
     reward = jnp.where(ok, stepped.reward, 0.0)
@@ -162,7 +164,67 @@ def rollout(
       one_step, (env_state, episodes, jnp.zeros((), jnp.int32)),
       jax.random.split(key_steps, unroll_length),
   )
+  chex.assert_shape([transitions.reward, transitions.done], (unroll_length, num_envs))
   return env_state, episodes, transitions, {"rollout/nonfinite_resets": nonfinite}
+
+
+EpisodeActFn = Callable[[jax.Array, envs_lib.EnvState], jax.Array]  # (key, state [B]) -> [B, A]
+
+
+def run_episodes(
+    env: envs_lib.Env,
+    act_fn: EpisodeActFn,
+    key: jax.Array,
+    num_envs: int,
+    frame_fn: Callable[[envs_lib.EnvState], Any] | None = None,
+):
+  """Plays one episode in each of `num_envs` fresh envs, until all have ended or hit the limit.
+
+  The one evaluation loop: training's evaluations (`evaluate`) and the evaluate CLI both run it.
+  Pure and jittable. An env's episode ends at its first `done` (termination or time limit) or at
+  its first non-finite observation or reward (MJX can blow up), whose step is counted with zero
+  reward. No auto-reset; the loop stops as soon as every episode has ended.
+
+  Args:
+    act_fn: (key, env_state [B]) -> action [B, A]; step t's key is `fold_in(split(key)[1], t)`.
+    key: reset keys are `split(split(key)[0], num_envs)`.
+    frame_fn: also record env 0's states through it (e.g. `render.frame_of`), from its reset on.
+  Returns:
+    (returns [B], lengths [B], frames): frames are [episode_length + 1, ...] (only the first
+    lengths[0] + 1 mean anything), or None without `frame_fn`.
+  """
+  key_reset, key_steps = jax.random.split(key)
+  state = jax.vmap(env.reset)(jax.random.split(key_reset, num_envs))
+  step_fn = jax.vmap(env.step)
+  horizon = env.episode_length
+  frames = None
+  if frame_fn is not None:
+    first = frame_fn(jax.tree.map(lambda x: x[0], state))
+    frames = jax.tree.map(
+        lambda x: jnp.zeros((horizon + 1,) + x.shape, x.dtype).at[0].set(x), first)
+
+  def running(carry):
+    t, _, _, _, alive, _ = carry
+    return (t < horizon) & jnp.any(alive > 0)
+
+  def one_step(carry):
+    t, state, total, length, alive, frames = carry
+    action = act_fn(jax.random.fold_in(key_steps, t), state)
+    chex.assert_shape(action, (num_envs, env.action_size))
+    state = step_fn(state, action)
+    finite = jnp.all(jnp.isfinite(state.obs), axis=-1) & jnp.isfinite(state.reward)
+    total = total + alive * jnp.where(finite, state.reward, 0.0)
+    length = length + alive
+    alive = alive * (1.0 - state.done) * finite
+    if frame_fn is not None:
+      now = frame_fn(jax.tree.map(lambda x: x[0], state))
+      frames = jax.tree.map(lambda buf, x: buf.at[t + 1].set(x), frames, now)
+    return t + 1, state, total, length, alive, frames
+
+  zeros = jnp.zeros((num_envs,), jnp.float32)
+  carry = (jnp.zeros((), jnp.int32), state, zeros, zeros, jnp.ones_like(zeros), frames)
+  _, _, total, length, _, frames = jax.lax.while_loop(running, one_step, carry)
+  return total, length, frames
 
 
 def evaluate(
@@ -172,30 +234,16 @@ def evaluate(
     key: jax.Array,
     num_envs: int,
 ) -> dict:
-  """Return of one full episode per env (no auto-reset; steps after the end are not counted).
+  """Return of one full episode per env (`run_episodes`), as training's metrics.
 
-  Runs `env.episode_length` steps; with a deterministic `act_fn` this is the usual "eval return".
+  `act_fn` is the rollout's (key, normalised obs, state) -> (action, extras); with a deterministic
+  one this is the usual "eval return".
   """
-  key_reset, key_steps = jax.random.split(key)
-  state = jax.vmap(env.reset)(jax.random.split(key_reset, num_envs))
-  step_fn = jax.vmap(env.step)
 
-  def one_step(carry, key_step):
-    state, total, length, alive = carry
-    obs = normalizer.normalize(obs_stats, state.obs)
-    action, _ = act_fn(key_step, obs, state)
-    state = step_fn(state, action)
-    reward = jnp.where(jnp.isfinite(state.reward), state.reward, 0.0)
-    total = total + alive * reward
-    length = length + alive
-    alive = alive * (1.0 - state.done)
-    return (state, total, length, alive), None
+  def act(key_step, state):
+    return act_fn(key_step, normalizer.normalize(obs_stats, state.obs), state)[0]
 
-  zeros = jnp.zeros((num_envs,), jnp.float32)
-  (_, total, length, _), _ = jax.lax.scan(
-      one_step, (state, zeros, zeros, jnp.ones_like(zeros)),
-      jax.random.split(key_steps, env.episode_length),
-  )
+  total, length, _ = run_episodes(env, act, key, num_envs)
   return {
       "eval/return": jnp.mean(total),
       "eval/return_std": jnp.std(total),

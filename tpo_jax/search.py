@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
+from typing import NamedTuple
 
 import chex
 import jax
@@ -65,59 +66,6 @@ def _step(step_fn: StepFn, states: EnvState, actions: jax.Array) -> EnvState:
   return jax.vmap(jax.vmap(step_fn))(states, actions)
 
 
-def _sample(policy_fn: PolicyFn, obs: jax.Array, noise: jax.Array, config: SearchConfig):
-  """K actions a_k = mean + std * noise_k from pi(.|s) for every state obs [..., O], and priors.
-
-  Args: noise [..., K, A] standard normal draws. Returns (actions [..., K, A], priors [..., K]).
-  """
-  mean, std = policy_fn(obs)  # [..., A]
-  k = config.num_actions
-  actions = mean[..., None, :] + std[..., None, :] * noise  # [..., K, A]
-  if config.prior == "density":
-    log_prob = networks_lib.gaussian_log_prob(mean[..., None, :], std[..., None, :], actions)
-    priors = jax.nn.softmax(log_prob, axis=-1)
-  else:
-    priors = jnp.full(actions.shape[:-1], 1.0 / k)
-  return actions, priors
-
-
-def _worst_finite(rewards: jax.Array, mask) -> jax.Array:
-  """min over the last axis of the finite rewards where `mask`, 0 if there are none."""
-  worst = jnp.min(jnp.where(mask & jnp.isfinite(rewards), rewards, jnp.inf), axis=-1)
-  return jnp.where(jnp.isfinite(worst), worst, 0.0)
-
-
-def _sanitize(children: EnvState, value_fn: ValueFn, worst: jax.Array, config: SearchConfig):
-  """(reward, discount, value, done) of stepped children, safe against broken physics.
-
-  A child whose reward or observation is not finite (exploding physics) counts as terminated, with
-  the reward `worst` (the worst finite reward of its siblings): never expanded, never preferred to
-  a finite sibling, and no NaN reaches the statistics.
-  """
-  finite = jnp.isfinite(children.reward) & jnp.all(jnp.isfinite(children.obs), axis=-1)
-  reward = jnp.where(finite, children.reward, worst)
-  terminated = (children.terminated > 0) | ~finite
-  value = jnp.where(terminated, 0.0, value_fn(jnp.where(finite[..., None], children.obs, 0.0)))
-  discount = jnp.where(terminated, 0.0, config.discount)
-  return reward, discount, value, terminated | (children.truncated > 0)
-
-
-def _expand_all(policy_fn, value_fn, step_fn, states: EnvState, noise, config: SearchConfig):
-  """Draws K actions at each state ([B, M]) and steps them all in one call ([B, M*K]).
-
-  Returns the Expansion ([B, M, K]) and the children's states ([B, M, K, ...]).
-  """
-  b, m = states.obs.shape[:2]
-  k = config.num_actions
-  actions, priors = _sample(policy_fn, states.obs, noise, config)
-  repeated = jax.tree.map(lambda x: jnp.repeat(x, k, axis=1), states)
-  flat = _step(step_fn, repeated, actions.reshape(b, m * k, -1))
-  children = jax.tree.map(lambda x: x.reshape((b, m, k) + x.shape[2:]), flat)
-  worst = _worst_finite(children.reward, True)[..., None]  # over the K siblings
-  reward, discount, value, done = _sanitize(children, value_fn, worst, config)
-  return Expansion(actions, priors, reward, discount, value, done), children
-
-
 def _gather(tree_of_arrays, *indices):
   """x[b, i_bp, ...] for every leaf: indices [B, P] (or [B]) -> leaves [B, P, ...] (or [B, ...]).
 
@@ -139,18 +87,174 @@ def _write_block(buffer, block, start):
   )
 
 
-def _select_round(tree: Tree, config: SearchConfig):
+# ------------------------------------------------------------------------------------------------
+# Variants. Each ablation of SearchConfig is a function, picked and bound once by `variant`
+# (as mctx binds its Q transform): a new prior, expansion or Q transform is one more function.
+
+
+def density_priors(mean: jax.Array, std: jax.Array, actions: jax.Array) -> jax.Array:
+  """prior="density": softmax over the K samples of log pi(a_k|s). mean, std [..., A]."""
+  log_prob = networks_lib.gaussian_log_prob(mean[..., None, :], std[..., None, :], actions)
+  return jax.nn.softmax(log_prob, axis=-1)
+
+
+def uniform_priors(mean: jax.Array, std: jax.Array, actions: jax.Array) -> jax.Array:
+  """prior="uniform": 1/K for each of the K samples."""
+  del mean, std
+  return jnp.full(actions.shape[:-1], 1.0 / actions.shape[-2])
+
+
+PRIOR_FNS = {"density": density_priors, "uniform": uniform_priors}
+PriorFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+
+
+class Fns(NamedTuple):
+  """What the variants call, for one search: the bound sampler, the value, the env step."""
+
+  sample: Callable  # (obs [..., O], noise [..., K, A]) -> (actions [..., K, A], priors [..., K])
+  value: ValueFn
+  step: StepFn
+  discount: float
+
+
+class Variant(NamedTuple):
+  """The functions one SearchConfig selects (`variant`)."""
+
+  priors: PriorFn  # config.prior
+  expand_root: Callable  # config.expand, config.state_storage: see _root_all / _root_lazy
+  expand_leaf: Callable  # the same: see _leaf_all / _leaf_lazy
+  edges: tree_lib.Edges  # config.expand: how the tree's edges read (tree.EAGER / tree.LAZY)
+  q_transform: tree_lib.QTransform  # config.q_transform (tree.Q_TRANSFORM_FNS)
+
+
+def _sample(policy_fn: PolicyFn, priors_fn: PriorFn, obs: jax.Array, noise: jax.Array):
+  """K actions a_k = mean + std * noise_k from pi(.|s) for every state obs [..., O], and priors.
+
+  Args: noise [..., K, A] standard normal draws. Returns (actions [..., K, A], priors [..., K]).
+  """
+  mean, std = policy_fn(obs)  # [..., A]
+  actions = mean[..., None, :] + std[..., None, :] * noise  # [..., K, A]
+  return actions, priors_fn(mean, std, actions)
+
+
+def _worst_finite(rewards: jax.Array, mask) -> jax.Array:
+  """min over the last axis of the finite rewards where `mask`, 0 if there are none."""
+  worst = jnp.min(jnp.where(mask & jnp.isfinite(rewards), rewards, jnp.inf), axis=-1)
+  return jnp.where(jnp.isfinite(worst), worst, 0.0)
+
+
+def _sanitize(children: EnvState, value_fn: ValueFn, worst: jax.Array, discount: float):
+  """(reward, discount, value, done) of stepped children, safe against broken physics.
+
+  A child whose reward or observation is not finite (exploding physics) counts as terminated, with
+  the reward `worst` (the worst finite reward of its siblings): never expanded, never preferred to
+  a finite sibling, and no NaN reaches the statistics.
+  """
+  finite = jnp.isfinite(children.reward) & jnp.all(jnp.isfinite(children.obs), axis=-1)
+  reward = jnp.where(finite, children.reward, worst)
+  terminated = (children.terminated > 0) | ~finite
+  value = jnp.where(terminated, 0.0, value_fn(jnp.where(finite[..., None], children.obs, 0.0)))
+  discount = jnp.where(terminated, 0.0, discount)
+  return reward, discount, value, terminated | (children.truncated > 0)
+
+
+def _expand_all(fns: Fns, states: EnvState, noise):
+  """Draws K actions at each state ([B, M]) and steps them all in one call ([B, M*K]).
+
+  Returns the Expansion ([B, M, K]) and the children's states ([B, M, K, ...]).
+  """
+  b, m = states.obs.shape[:2]
+  k = noise.shape[-2]
+  actions, priors = fns.sample(states.obs, noise)
+  repeated = jax.tree.map(lambda x: jnp.repeat(x, k, axis=1), states)
+  flat = _step(fns.step, repeated, actions.reshape(b, m * k, -1))
+  children = jax.tree.map(lambda x: x.reshape((b, m, k) + x.shape[2:]), flat)
+  worst = _worst_finite(children.reward, True)[..., None]  # over the K siblings
+  reward, discount, value, done = _sanitize(children, fns.value, worst, fns.discount)
+  return Expansion(actions, priors, reward, discount, value, done), children
+
+
+def _unstepped(fns: Fns, obs, noise) -> Expansion:
+  """K sampled edges not stepped yet (expand="lazy"): rewards and values are filled on entry."""
+  actions, priors = fns.sample(obs, noise)
+  zeros = jnp.zeros(priors.shape)
+  return Expansion(actions, priors, zeros, zeros, zeros, zeros > 0)
+
+
+# expand_root(fns, states [B, 1], noise [B, 1, K, A]) -> (Expansion [B, 1, K], node 0's states).
+
+
+def _root_all(fns: Fns, states: EnvState, noise, keep_children: bool):
+  """expand="all": the root's K children stepped in one call; kept with state_storage="edges"."""
+  expansion, children = _expand_all(fns, states, noise)
+  return expansion, children if keep_children else states  # [B, 1, K, ...] or [B, 1, ...]
+
+
+def _root_lazy(fns: Fns, states: EnvState, noise):
+  """expand="lazy": the root's K actions, none stepped."""
+  return _unstepped(fns, states.obs, noise), states
+
+
+# expand_leaf(fns, tree, node, action, valid, noise [B, P, K, A]) -> (tree, Expansion [B, P, K],
+# leaf value [B, P], create [B, P], the new nodes' states): one env call on the whole batch.
+
+
+def _leaf_all(fns: Fns, tree: Tree, node, action, valid, noise, keep_children: bool):
+  """expand="all": the leaf's child was stepped with its siblings; step its K children."""
+  if keep_children:
+    leaf = _gather(tree.states, node, action)
+  else:  # Re-derive the leaf's state from its parent's: one more (B x P) env call.
+    leaf = _step(fns.step, _gather(tree.states, node), _gather(tree.children_actions, node, action))
+  expansion, children = _expand_all(fns, leaf, noise)
+  leaf_value = _gather(tree.children_values, node, action)
+  create = valid & ~_gather(tree.children_done, node, action)
+  return tree, expansion, leaf_value, create, children if keep_children else leaf
+
+
+def _leaf_lazy(fns: Fns, tree: Tree, node, action, valid, noise):
+  """expand="lazy": step only the entered edge. A revisited terminal/truncated edge steps too
+  (masked)."""
+  leaf_action = _gather(tree.children_actions, node, action)  # [B, P, A]
+  known_value = _gather(tree.children_values, node, action)
+  child = _step(fns.step, _gather(tree.states, node), leaf_action)
+  stepped = _gather(tree.children_visits, node) > 0  # [B, P, K] siblings stepped before
+  worst = _worst_finite(_gather(tree.children_rewards, node), stepped)
+  reward, discount, value, done = _sanitize(child, fns.value, worst, fns.discount)
+  first_visit = valid & (_gather(tree.children_visits, node, action) == 0)
+  tree = tree_lib.set_edges(tree, node, action, reward, discount, value, done, first_visit)
+  leaf_value = jnp.where(first_visit, value, known_value)
+  create = first_visit & ~done
+  return tree, _unstepped(fns, child.obs, noise), leaf_value, create, child
+
+
+def variant(config: SearchConfig) -> Variant:
+  """The functions `config` selects, bound once."""
+  keep = config.stores_children
+  expansions = {
+      "all": (functools.partial(_root_all, keep_children=keep),
+              functools.partial(_leaf_all, keep_children=keep), tree_lib.EAGER),
+      "lazy": (_root_lazy, _leaf_lazy, tree_lib.LAZY),
+  }
+  root, leaf, edges = expansions[config.expand]
+  return Variant(PRIOR_FNS[config.prior], root, leaf, edges,
+                 tree_lib.Q_TRANSFORM_FNS[config.q_transform])
+
+
+# ------------------------------------------------------------------------------------------------
+# The search.
+
+
+def _select_round(tree: Tree, config: SearchConfig, v: Variant):
   """For one tree: P leaf edges, each selected with the previous ones pending. [P] each."""
+  select = functools.partial(tree_lib.select, c_puct=config.c_puct, edges=v.edges,
+                             q_transform=v.q_transform)
   if config.parallel_simulations == 1:
-    node, action, collision, _ = tree_lib.select(
-        tree, config.c_puct, config.lazy, minmax=config.minmax
-    )
+    node, action, collision, _ = select(tree)
     return node[None], action[None], collision[None]
 
   def body(pending, _):
-    node, action, collision, pending = tree_lib.select(
-        tree, config.c_puct, config.lazy, pending, config.virtual_loss, config.minmax
-    )
+    node, action, collision, pending = select(tree, pending=pending,
+                                              virtual_loss=config.virtual_loss)
     return pending, (node, action, collision)
 
   pending = jnp.zeros(tree.children_index.shape, jnp.int32)
@@ -158,7 +262,7 @@ def _select_round(tree: Tree, config: SearchConfig):
   return leaves
 
 
-def _simulate(policy_fn, value_fn, step_fn, gaussian, config: SearchConfig, rnd, tree: Tree):
+def _simulate(fns: Fns, gaussian, config: SearchConfig, v: Variant, rnd, tree: Tree):
   """One round of P simulations on every tree: select, step once, expand, back up.
 
   The round creates nodes first..first+P-1 and draws their actions from gaussian[first + p].
@@ -167,40 +271,17 @@ def _simulate(policy_fn, value_fn, step_fn, gaussian, config: SearchConfig, rnd,
   noise = jnp.moveaxis(
       jax.lax.dynamic_slice_in_dim(gaussian, first, config.parallel_simulations), 0, 1
   )  # [B, P, K, A]
-  node, action, collision = jax.vmap(functools.partial(_select_round, config=config))(tree)
+  node, action, collision = jax.vmap(functools.partial(_select_round, config=config, v=v))(tree)
   valid = ~collision  # [B, P]
-  leaf_action = _gather(tree.children_actions, node, action)  # [B, P, A]
-  known_value = _gather(tree.children_values, node, action)
-  if config.lazy:
-    # Step only the entered edge. A revisited terminal/truncated edge steps too (masked).
-    child = _step(step_fn, _gather(tree.states, node), leaf_action)
-    stepped = _gather(tree.children_visits, node) > 0  # [B, P, K] siblings stepped before
-    worst = _worst_finite(_gather(tree.children_rewards, node), stepped)
-    reward, discount, value, done = _sanitize(child, value_fn, worst, config)
-    first_visit = valid & (_gather(tree.children_visits, node, action) == 0)
-    tree = tree_lib.set_edges(tree, node, action, reward, discount, value, done, first_visit)
-    leaf_value = jnp.where(first_visit, value, known_value)
-    create = first_visit & ~done
-    actions, priors = _sample(policy_fn, child.obs, noise, config)
-    zeros = jnp.zeros(priors.shape)
-    expansion = Expansion(actions, priors, zeros, zeros, zeros, zeros > 0)
-    new_states = child
-  else:
-    if config.stores_children:
-      leaf = _gather(tree.states, node, action)
-    else:  # Re-derive the leaf's state from its parent's: one more (B x P) env call.
-      leaf = _step(step_fn, _gather(tree.states, node), leaf_action)
-    expansion, children = _expand_all(policy_fn, value_fn, step_fn, leaf, noise, config)
-    leaf_value = known_value
-    create = valid & ~_gather(tree.children_done, node, action)
-    new_states = children if config.stores_children else leaf
+  tree, expansion, leaf_value, create, new_states = v.expand_leaf(
+      fns, tree, node, action, valid, noise)
   # Slots of simulations that create no node get states too; nothing ever reads them.
   tree = tree.replace(states=_write_block(tree.states, new_states, first))
   tree = tree_lib.add_nodes(tree, first, node, action, leaf_value, expansion, create)
   return jax.vmap(tree_lib.backup)(tree, node, action, leaf_value, valid)
 
 
-def _init_tree(policy_fn, value_fn, step_fn, root: EnvState, gaussian, key, config: SearchConfig):
+def _init_tree(fns: Fns, root: EnvState, gaussian, key, config: SearchConfig, v: Variant):
   """A tree holding the root alone: K sampled children with Dirichlet noise on their priors.
 
   Returns (tree, eta [B, K]); eta is uniform when dirichlet_weight = 0.
@@ -208,14 +289,7 @@ def _init_tree(policy_fn, value_fn, step_fn, root: EnvState, gaussian, key, conf
   batch_size, k = root.obs.shape[0], config.num_actions
   states = jax.tree.map(lambda x: x[:, None], root)  # [B, 1, ...]
   eps = gaussian[0][:, None]  # [B, 1, K, A]
-  if config.lazy:
-    actions, priors = _sample(policy_fn, states.obs, eps, config)
-    zeros = jnp.zeros(priors.shape)
-    expansion = Expansion(actions, priors, zeros, zeros, zeros, zeros > 0)
-  else:
-    expansion, children = _expand_all(policy_fn, value_fn, step_fn, states, eps, config)
-    if config.stores_children:
-      states = children  # [B, 1, K, ...]
+  expansion, states = v.expand_root(fns, states, eps)
   w = config.dirichlet_weight
   if w > 0:
     alpha = jnp.full((k,), config.dirichlet_alpha)
@@ -228,14 +302,15 @@ def _init_tree(policy_fn, value_fn, step_fn, root: EnvState, gaussian, key, conf
   action_size = expansion.actions.shape[-1]
   tree = tree_lib.empty(batch_size, n, k, action_size, _write_block(buffer, states, 0))
   no_parent = jnp.full((batch_size, 1), Tree.NO_PARENT, jnp.int32)
-  raw_value = value_fn(root.obs)[:, None]  # [B, 1]
+  raw_value = fns.value(root.obs)[:, None]  # [B, 1]
   tree = tree_lib.add_nodes(
       tree, Tree.ROOT_INDEX, no_parent, no_parent * 0, raw_value, expansion, no_parent < 0
   )
   return tree, eta
 
 
-def _decide(tree: Tree, root_time: jax.Array, key: jax.Array, config: SearchConfig):
+def _decide(tree: Tree, root_time: jax.Array, key: jax.Array, config: SearchConfig,
+            v: Variant | None = None):
   """The played child: most visits, ties broken by Q + U; sampled while the temperature says so.
 
   threshold: sample k with probability N_k / N while the episode's time is < tau, else argmax.
@@ -243,12 +318,13 @@ def _decide(tree: Tree, root_time: jax.Array, key: jax.Array, config: SearchConf
   greedy:    argmax always.
   Returns (index [B], Q [B, K]).
   """
+  v = variant(config) if v is None else v
   root = jnp.full(root_time.shape, Tree.ROOT_INDEX)
-  q = jax.vmap(functools.partial(tree_lib.qvalues, lazy=config.lazy))(tree, root)
+  q = jax.vmap(v.edges.qvalues)(tree, root)
 
   def puct(tree, node):
-    bounds = tree_lib.q_bounds(tree, config.lazy) if config.minmax else None
-    return tree_lib.puct_scores(tree, node, config.c_puct, config.lazy, bounds=bounds)
+    transform = v.q_transform(tree, v.edges)
+    return tree_lib.puct_scores(tree, node, config.c_puct, v.edges, transform)
 
   scores = jax.vmap(puct)(tree, root)
   visits = tree.children_visits[:, Tree.ROOT_INDEX]  # [B, K]
@@ -290,11 +366,13 @@ def search(
   action_size = jax.eval_shape(policy_fn, root.obs)[0].shape[-1]
   shape = (config.num_nodes, root.obs.shape[0], config.num_actions, action_size)
   gaussian = jax.random.normal(key_actions, shape)  # [N, B, K, A]
-  tree, noise = _init_tree(policy_fn, value_fn, step_fn, root, gaussian, key_noise, config)
-  simulate = functools.partial(_simulate, policy_fn, value_fn, step_fn, gaussian, config)
+  v = variant(config)
+  fns = Fns(functools.partial(_sample, policy_fn, v.priors), value_fn, step_fn, config.discount)
+  tree, noise = _init_tree(fns, root, gaussian, key_noise, config, v)
+  simulate = functools.partial(_simulate, fns, gaussian, config, v)
   tree = jax.lax.fori_loop(0, config.num_rounds, simulate, tree)
 
-  index, q = _decide(tree, root.time, key_decide, config)
+  index, q = _decide(tree, root.time, key_decide, config, v)
   visits = tree.children_visits[:, Tree.ROOT_INDEX]
   weights = visits / jnp.maximum(jnp.sum(visits, axis=-1, keepdims=True), 1)
   clip = 1.0 if config.clip_targets else None

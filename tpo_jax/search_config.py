@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 
-PRIORS = ("density", "uniform")
+PRIORS = ("density", "uniform")  # search.PRIOR_FNS implements each
 EXPANDS = ("all", "lazy")
 STORAGES = ("edges", "nodes")
 TEMPERATURE_MODES = ("threshold", "softmax", "greedy")
@@ -93,10 +93,6 @@ class SearchConfig:
   @property
   def lazy(self) -> bool:
     return self.expand == "lazy"
-
-  @property
-  def minmax(self) -> bool:
-    return self.q_transform == "minmax"
 
   @property
   def stores_children(self) -> bool:

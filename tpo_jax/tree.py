@@ -17,15 +17,19 @@ Conventions (checked by `tests/test_search.py`):
     counted on the edge only.
 
 `qvalues`, `puct_scores`, `select` and `backup` work on one tree (no B axis) and are vmapped by
-`search.py`; `add_nodes` and `set_edges` write a round's results into the batched tree.
+`search.py`; `add_nodes` and `set_edges` write a round's results into the batched tree. The
+variants are functions that `search.py` binds once, as mctx binds its Q transform: the reading of
+the edges per expansion variant (`EAGER`, `LAZY`) and the Q transform (`Q_TRANSFORM_FNS`).
 
 Letters: B envs, N nodes, K children per node, A action dims, P parallel simulations.
 """
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from collections.abc import Callable
+from typing import Any, ClassVar, NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -109,70 +113,109 @@ def empty(batch_size: int, num_nodes: int, num_actions: int, action_size: int, s
 # Per-tree operations (no B axis).
 
 
-def qvalues(tree: Tree, node: jax.Array, lazy: bool) -> jax.Array:
+def qvalues(tree: Tree, node: jax.Array) -> jax.Array:
   """Eq. (2) for the K children of `node`: Q(s, a_k) = r(s, a_k) + gamma_k * W(s, a_k) / N(s, a_k).
 
   gamma_k = gamma * (1 - terminated(s'_k)), so a terminal child is not bootstrapped. An unvisited
   child of a node expanded with expand="all" was stepped with its siblings, so v(s'_k) stands in
   for W/N: Q = r + gamma_k * v(s'_k) is defined before the first visit and does not jump at it.
-  Under expand="lazy" an unvisited child has not been stepped; its Q is the parent's current mean
-  value W(s) / N(s), the best guess of Q(s, a) for an a drawn from the policy.
 
   Returns: [K] float32.
   """
   visits = tree.children_visits[node]
   mean = tree.children_value_sums[node] / jnp.maximum(visits, 1)
   bootstrap = jnp.where(visits > 0, mean, tree.children_values[node])
-  q = tree.children_rewards[node] + tree.children_discounts[node] * bootstrap
-  if lazy:
-    parent_value = tree.node_value_sums[node] / jnp.maximum(tree.node_visits[node], 1)
-    q = jnp.where(visits > 0, q, parent_value)
-  return q
+  return tree.children_rewards[node] + tree.children_discounts[node] * bootstrap
 
 
-def q_bounds(tree: Tree, lazy: bool) -> tuple[jax.Array, jax.Array]:
-  """MuZero's min-max statistics: the least and greatest Q (Eq. 2) over every known edge.
+def lazy_qvalues(tree: Tree, node: jax.Array) -> jax.Array:
+  """`qvalues` under expand="lazy", where an unvisited child has not been stepped: its Q is the
+  parent's current mean value W(s) / N(s), the best guess of Q(s, a) for an a drawn from the
+  policy. Returns: [K] float32.
+  """
+  q = qvalues(tree, node)
+  parent_value = tree.node_value_sums[node] / jnp.maximum(tree.node_visits[node], 1)
+  return jnp.where(tree.children_visits[node] > 0, q, parent_value)
 
-  An edge is known once its node exists (expand="all" steps every child at creation), or once it
-  was visited (expand="lazy"). Returns (lo [], hi []); (0, 0) for a tree without known edges.
+
+def known_edges(tree: Tree) -> jax.Array:
+  """[N, K] bool: edges whose Q is known. expand="all" steps every child at its node's creation."""
+  return jnp.broadcast_to((tree.node_visits > 0)[:, None], tree.children_visits.shape)
+
+
+def lazy_known_edges(tree: Tree) -> jax.Array:
+  """`known_edges` under expand="lazy": an edge is known once it was visited (stepped)."""
+  return known_edges(tree) & (tree.children_visits > 0)
+
+
+def expandable(tree: Tree, node: jax.Array) -> jax.Array:
+  """[K] bool: entering the edge would create a node (it has none and its child is not done)."""
+  return (tree.children_index[node] == Tree.UNVISITED) & ~tree.children_done[node]
+
+
+def lazy_expandable(tree: Tree, node: jax.Array) -> jax.Array:
+  """`expandable` under expand="lazy": entering the edge would step it for the first time."""
+  return (tree.children_index[node] == Tree.UNVISITED) & (tree.children_visits[node] == 0)
+
+
+class Edges(NamedTuple):
+  """How an expansion variant reads a tree's edges; `search.py` binds one of `EAGER`, `LAZY`."""
+
+  qvalues: Callable[[Tree, jax.Array], jax.Array]  # (tree, node) -> Q [K]
+  known: Callable[[Tree], jax.Array]  # tree -> [N, K] bool, the edges Q transforms may read
+  expandable: Callable[[Tree, jax.Array], jax.Array]  # (tree, node) -> [K] bool
+
+
+EAGER = Edges(qvalues, known_edges, expandable)  # expand="all"
+LAZY = Edges(lazy_qvalues, lazy_known_edges, lazy_expandable)  # expand="lazy"
+
+
+def q_bounds(tree: Tree, known: Callable[[Tree], jax.Array]) -> tuple[jax.Array, jax.Array]:
+  """MuZero's min-max statistics: the least and greatest Q (Eq. 2) over the `known` edges.
+
+  Returns (lo [], hi []); (0, 0) for a tree without known edges.
   """
   visits = tree.children_visits
   mean = tree.children_value_sums / jnp.maximum(visits, 1)
   bootstrap = jnp.where(visits > 0, mean, tree.children_values)
   q = tree.children_rewards + tree.children_discounts * bootstrap  # [N, K]
-  known = jnp.broadcast_to((tree.node_visits > 0)[:, None], q.shape)
-  if lazy:
-    known = known & (visits > 0)
-  lo = jnp.min(jnp.where(known, q, jnp.inf))
-  hi = jnp.max(jnp.where(known, q, -jnp.inf))
-  empty = ~jnp.any(known)
+  mask = known(tree)
+  lo = jnp.min(jnp.where(mask, q, jnp.inf))
+  hi = jnp.max(jnp.where(mask, q, -jnp.inf))
+  empty = ~jnp.any(mask)
   return jnp.where(empty, 0.0, lo), jnp.where(empty, 0.0, hi)
 
 
-def normalize_q(q: jax.Array, bounds: tuple[jax.Array, jax.Array] | None) -> jax.Array:
-  """(q - lo) / (hi - lo) with the tree's bounds (in [0, 1] for known edges); q if None."""
-  if bounds is None:
-    return q
-  lo, hi = bounds
-  return (q - lo) / jnp.maximum(hi - lo, 1e-8)
+# Q transforms (config.q_transform): (tree, edges) -> the map PUCT applies to a node's Q [K]
+# before adding U. Taken once per descent (per tree), so whole-tree statistics cost one pass; a
+# new transform is one more function here and its name in search_config.Q_TRANSFORMS.
+QTransform = Callable[[Tree, Edges], Callable[[jax.Array], jax.Array]]
 
 
-def expandable(tree: Tree, node: jax.Array, lazy: bool) -> jax.Array:
-  """[K] bool: entering the edge would create a node (or, lazily, step it for the first time)."""
-  unexpanded = tree.children_index[node] == Tree.UNVISITED
-  if lazy:
-    return unexpanded & (tree.children_visits[node] == 0)
-  return unexpanded & ~tree.children_done[node]
+def q_identity(tree: Tree, edges: Edges) -> Callable[[jax.Array], jax.Array]:
+  """Raw Q, as in the paper."""
+  del tree, edges
+  return lambda q: q
+
+
+def q_minmax(tree: Tree, edges: Edges) -> Callable[[jax.Array], jax.Array]:
+  """(q - lo) / (hi - lo) with the tree's `q_bounds` (in [0, 1] for known edges; MuZero), so
+  that c_puct means the same whatever the reward scale."""
+  lo, hi = q_bounds(tree, edges.known)
+  return lambda q: (q - lo) / jnp.maximum(hi - lo, 1e-8)
+
+
+Q_TRANSFORM_FNS: dict[str, QTransform] = {"none": q_identity, "minmax": q_minmax}
 
 
 def puct_scores(
     tree: Tree,
     node: jax.Array,
     c_puct: float,
-    lazy: bool,
+    edges: Edges = EAGER,
+    transform: Callable[[jax.Array], jax.Array] = lambda q: q,
     pending=None,
     virtual_loss: float = 0.0,
-    bounds: tuple[jax.Array, jax.Array] | None = None,
 ) -> jax.Array:
   """Q + U of Eq. (1) for the K children of `node`, with a virtual loss for pending simulations.
 
@@ -182,17 +225,17 @@ def puct_scores(
   so at a node's first selection U = 0 and the pick is argmax of the one-step lookahead Q.
   Ties go to the lowest index; the K children are i.i.d. samples, so that is an unbiased choice.
 
+  `transform` (a Q transform's map, bound to this tree; the identity is raw Q, as in the paper)
+  rescales Q before U is added.
+
   `pending` [N, K] (parallel simulations only; None is exactly Eq. 1) counts the simulations of
   the current round already routed through each edge. Each counts as `virtual_loss` extra visits
   that returned the node's worst child Q, and an expandable edge that is already pending is
   blocked (-inf), so that one round does not create the same node twice.
 
-  `bounds` (from `q_bounds`; None is raw Q, as in the paper) rescales Q to the tree's [0, 1]
-  before U is added, so that c_puct means the same whatever the reward scale.
-
   Returns: [K] float32.
   """
-  q = normalize_q(qvalues(tree, node, lazy), bounds)
+  q = transform(edges.qvalues(tree, node))
   visits = tree.children_visits[node].astype(jnp.float32)
   if pending is None:
     return q + c_puct * tree.children_priors[node] * jnp.sqrt(jnp.sum(visits)) / (1.0 + visits)
@@ -201,23 +244,24 @@ def puct_scores(
   worst = jnp.min(q)
   q = jnp.where(virtual > 0, (visits * q + virtual * worst) / jnp.where(virtual > 0, total, 1.0), q)
   u = c_puct * tree.children_priors[node] * jnp.sqrt(jnp.sum(total)) / (1.0 + total)
-  blocked = (pending[node] > 0) & expandable(tree, node, lazy)
+  blocked = (pending[node] > 0) & edges.expandable(tree, node)
   return jnp.where(blocked, -jnp.inf, q + u)
 
 
 def select(
     tree: Tree,
     c_puct: float,
-    lazy: bool,
+    edges: Edges = EAGER,
+    q_transform: QTransform = q_identity,
     pending=None,
     virtual_loss: float = 0.0,
-    minmax: bool = False,
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
   """Descends from the root by argmax(Q + U) until an edge without a node.
 
   Args:
+    edges: the expansion variant's reading of the tree (`EAGER` or `LAZY`).
+    q_transform: applied to Q before U (its statistics taken once, before the descent).
     pending: None, or [N, K] int32 edges taken by earlier simulations of this round.
-    minmax: normalise Q by the tree's min-max bounds (taken once, before the descent).
   Returns:
     (leaf node [], leaf edge [], collision [], pending with this path added): the simulation ends
     on edge (node, edge); `collision` is true when every edge there was blocked, so the pick is an
@@ -229,7 +273,7 @@ def select(
 
   def body(carry):
     node, _, _, _, pending, depth = carry
-    scores = puct_scores(tree, node, c_puct, lazy, pending, virtual_loss, bounds)
+    scores = puct_scores(tree, node, c_puct, edges, transform, pending, virtual_loss)
     action = jnp.argmax(scores).astype(jnp.int32)
     child = tree.children_index[node, action]
     is_leaf = child == Tree.UNVISITED
@@ -239,7 +283,7 @@ def select(
       pending = pending.at[node, action].add(1)
     return jnp.where(is_leaf, node, child), action, is_leaf, collision, pending, depth + 1
 
-  bounds = q_bounds(tree, lazy) if minmax else None
+  transform = q_transform(tree, edges)
   root = jnp.int32(Tree.ROOT_INDEX)
   init = (root, jnp.int32(0), jnp.bool_(False), jnp.bool_(False), pending, jnp.int32(0))
   node, action, _, collision, pending, _ = jax.lax.while_loop(cond, body, init)
@@ -301,7 +345,12 @@ def add_nodes(tree: Tree, first, parent, action, raw_value, expansion: Expansion
   adds the visit to the path. The new rows are one contiguous block (a dynamic_update_slice); the
   edges are linked by one scatter that drops the simulations which create nothing.
   """
-  num_nodes = tree.num_nodes
+  num_nodes, k = tree.num_nodes, tree.num_actions
+  b, p = parent.shape
+  chex.assert_shape([parent, action, raw_value, create], (b, p))
+  chex.assert_shape(expansion.actions, (b, p, k, tree.children_actions.shape[-1]))
+  chex.assert_shape([expansion.priors, expansion.rewards, expansion.discounts, expansion.values,
+                     expansion.done], (b, p, k))
 
   def put(x, v, fill):
     mask = create.reshape(create.shape + (1,) * (v.ndim - create.ndim))
