@@ -72,6 +72,12 @@ def test_both_modes_write_the_statistics(point_run, tmp_path, capsys):
   assert report["policy"]["return_std"] == pytest.approx(float(expected["eval/return_std"]), 1e-4)
 
 
+def test_viewer_script_is_package_data():
+  """The viewer's JavaScript is tpo_jax/assets/viewer.js (package data), inlined in the page."""
+  js = render.viewer_js()
+  assert js.startswith("\n(function () {") and '"use strict"' in js and "</script" not in js
+
+
 class _Exploding(envs.PointEnv):
   """The point env whose physics blow up (NaN observation) at step 3 of every episode."""
 

@@ -11,7 +11,7 @@ import pytest
 import scipy.stats
 
 from tpo_jax import config as config_lib
-from tpo_jax import report, sweep
+from tpo_jax import report, stats, sweep
 
 EXPERIMENTS = os.path.join(os.path.dirname(__file__), "..", "experiments")
 # 4 iterations of 8 envs x 8 steps, 8-step episodes (so every iteration ends some), a checkpoint
@@ -195,18 +195,18 @@ def test_iqm_bootstrap_and_probability_of_improvement():
   rng = np.random.default_rng(0)
   for n in (1, 3, 4, 5, 10, 17):
     x = rng.normal(size=n)
-    np.testing.assert_allclose(report.iqm(x), scipy.stats.trim_mean(x, 0.25))
+    np.testing.assert_allclose(stats.iqm(x), scipy.stats.trim_mean(x, 0.25))
   # IQM of [0..9] drops the two lowest and two highest: mean(2..7) = 4.5.
-  assert report.iqm(np.arange(10.0)) == 4.5
+  assert stats.iqm(np.arange(10.0)) == 4.5
   tasks = [rng.normal(0, 1, 5), rng.normal(10, 1, 5)]
-  point, low, high = report.bootstrap_ci(tasks, report.pooled_iqm)
+  point, low, high = stats.bootstrap_ci(tasks, stats.pooled_iqm)
   assert low <= point <= high
-  assert report.bootstrap_ci([np.full(5, 3.0)], report.pooled_iqm) == (3.0, 3.0, 3.0)
+  assert stats.bootstrap_ci([np.full(5, 3.0)], stats.pooled_iqm) == (3.0, 3.0, 3.0)
   # TPO above PPO in every seed of both envs: P = 1; equal everywhere: 1/2 (ties count half).
   tpo, ppo = [np.array([5.0, 6.0]), np.array([2.5, 3.0])], [np.array([1.0, 2.0])] * 2
-  assert report.bootstrap_ci(tpo + ppo, report.probability_of_improvement) == (1.0, 1.0, 1.0)
+  assert stats.bootstrap_ci(tpo + ppo, stats.probability_of_improvement) == (1.0, 1.0, 1.0)
   same = [np.ones(3)] * 2
-  assert report.bootstrap_ci(same, report.probability_of_improvement)[0] == 0.5
+  assert stats.bootstrap_ci(same, stats.probability_of_improvement)[0] == 0.5
 
 
 def _write_rows(path, rows):

@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
+from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
 
 from tpo_jax import config as config_lib
 from tpo_jax import networks as networks_lib
@@ -103,8 +104,6 @@ class Checkpointer:
     self.directory = os.path.abspath(directory)
     if jax.process_index() == 0:  # one process of a multi-process run tidies the shared folder
       _clean_temporaries(self.directory)
-    from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
-
     # Keep the latest `max_to_keep`, plus named steps forever (the PPO checkpoint at the switch).
     policy = pp.AnyPreservationPolicy(
         [pp.LatestN(max_to_keep)] + ([pp.CustomSteps(list(keep_steps))] if keep_steps else []))

@@ -21,6 +21,8 @@ import sys
 import textwrap
 import warnings
 
+import jax
+
 from tpo_jax import config as config_lib
 
 # ------------------------------------------------------------------------------------------------
@@ -180,8 +182,6 @@ def presets_text() -> str:
 
 def enable_compilation_cache() -> None:
   """The persistent XLA cache ($TPO_JAX_CACHE, default ./.cache/jax), shared by every command."""
-  import jax
-
   if not jax.config.jax_compilation_cache_dir:
     cache = os.environ.get("TPO_JAX_CACHE", os.path.join(os.getcwd(), ".cache", "jax"))
     jax.config.update("jax_compilation_cache_dir", cache)

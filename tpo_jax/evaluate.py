@@ -36,11 +36,15 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import jax
+import numpy as np
+
 from tpo_jax import checkpoint as checkpoint_lib
-from tpo_jax import cli
+from tpo_jax import cli, envs
 from tpo_jax import config as config_lib
 from tpo_jax import render as render_lib
 from tpo_jax import rollout as rollout_lib
+from tpo_jax import search as search_lib
 
 MODES = ("policy", "search", "both")
 ACTORS = ("policy", "search")
@@ -90,8 +94,6 @@ def search_config(agent: Agent, overrides: dict):
 
 def search_actor(agent: Agent, env, config) -> ActFn:
   """The tree search's played action at each step (search.py, with `config` a SearchConfig)."""
-  from tpo_jax import search as search_lib
-
   search_fn = search_lib.make_search_fn(env, agent.networks, config)
 
   def act(key, env_state):
@@ -116,9 +118,6 @@ def evaluate_actor(env, act_fn: ActFn, key, num_episodes: int, batch_size: int,
 
   Batch i uses `fold_in(key, i)`, so two actors given the same key start from the same states.
   """
-  import jax
-  import numpy as np
-
   run = jax.jit(functools.partial(run_episodes, env, act_fn, num_envs=batch_size, record=record))
   start = time.time()
   compiled = run.lower(jax.random.fold_in(key, 0)).compile()
@@ -267,10 +266,6 @@ def main(argv: list[str] | None = None) -> int:
       args.video = None
 
   cli.enable_compilation_cache()
-  import jax
-
-  from tpo_jax import envs
-
   try:
     agent = load_agent(os.path.join(directory, str(step)))
     cli.silence_import_noise(import_mujoco=agent.config.env in envs.MJX_ENVS)

@@ -35,6 +35,8 @@ import sys
 import time
 from typing import Any
 
+import jax
+
 from tpo_jax import checkpoint as checkpoint_lib
 from tpo_jax import cli
 from tpo_jax import config as config_lib
@@ -303,8 +305,6 @@ def _check_record(run: Run) -> None:
 
 
 def _write_record(run: Run, spec_name: str) -> None:
-  import jax
-
   record = {"spec": spec_name, "env": run.env, "seeds": list(run.seeds),
             "point": dict(run.point), "mode": run.mode, "config": run.config.to_dict(),
             "device": jax.devices()[0].device_kind}

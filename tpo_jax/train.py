@@ -22,8 +22,13 @@ import signal
 import sys
 import time
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental import multihost_utils
+
 from tpo_jax import checkpoint as checkpoint_lib
-from tpo_jax import cli
+from tpo_jax import cli, envs, logger, parallel
 from tpo_jax import config as config_lib
 
 MODES = ("pair", "tpo", "ppo")
@@ -69,8 +74,6 @@ A resumed run takes every setting from its own config.json; only these may chang
 
 
 def build_parser() -> argparse.ArgumentParser:
-  from tpo_jax import envs
-
   p = cli.Parser(prog="python -m tpo_jax.train",
                  usage="%(prog)s [--env ENV] [--preset PRESET] [--mode MODE] [--name NAME] "
                        "[--resume] [--FIELD VALUE ...]",
@@ -285,8 +288,6 @@ def make_dirs(path: str) -> None:
 
 def _is_primary() -> bool:
   """Process 0 of a multi-process run (or the only process) writes the run's files."""
-  import jax
-
   return jax.process_index() == 0
 
 
@@ -298,16 +299,11 @@ def prepare_shared_run_dir(config: config_lib.Config, name: str | None, resume: 
   with it (one line, no hang) when process 0 refuses it. A multi-process run needs --name, since
   a generated name has a timestamp the processes could disagree on.
   """
-  import jax
-
   if jax.process_count() == 1:
     return prepare_run_dir(config, name, resume, create)
   if name is None:
     raise config_lib.ConfigError("a multi-process run needs --name: every process must name the "
                                  "same run directory")
-  import numpy as np
-  from jax.experimental import multihost_utils
-
   refused = None
   if jax.process_index() == 0:
     try:
@@ -345,8 +341,6 @@ def _expected_meta(config, env) -> dict:
 
 def _host_row(metrics: dict, seeds: int) -> dict:
   """Host floats: the mean over seeds, and with several seeds each seed's returns too."""
-  import numpy as np
-
   row = {k: float(np.mean(v)) for k, v in metrics.items()}
   if seeds > 1:
     for k in ("train/return", "eval/return"):
@@ -399,11 +393,8 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"),
   config.json. Returns the final metrics (host floats). Writes config.json, metrics.*, tb/,
   checkpoints/.
   """
-  import jax
-  import jax.numpy as jnp
-  import numpy as np
-
-  from tpo_jax import envs, logger, parallel
+  # The jitted program's modules (flax, optax): imported here, not at the top, so that --help
+  # and a bad flag need not load them.
   from tpo_jax import rollout as rollout_lib
   from tpo_jax import train_step as train_step_lib
 
@@ -602,14 +593,10 @@ def main(argv: list[str] | None = None) -> int:
   try:
     args, config = parse(sys.argv[1:] if argv is None else argv)
     if args.distributed or os.environ.get("JAX_COORDINATOR_ADDRESS"):
-      from tpo_jax import parallel
-
       parallel.initialize_distributed()  # before anything else touches jax
     run_dir = prepare_shared_run_dir(config, args.name, args.resume, create=False)
     if args.restore:  # fail before compiling on a bad checkpoint
       checkpoint_lib.read_meta(args.restore)
-    from tpo_jax import parallel
-
     parallel.resolve_num_devices(config)  # more devices than there are: refused here
     created = None if os.path.isdir(run_dir) else run_dir
     make_dirs(run_dir)
@@ -666,8 +653,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _mjx_envs() -> tuple[str, ...]:
-  from tpo_jax import envs
-
   return envs.MJX_ENVS
 
 

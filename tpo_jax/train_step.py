@@ -34,6 +34,7 @@ from tpo_jax import envs as envs_lib
 from tpo_jax import losses, normalizer
 from tpo_jax import networks as networks_lib
 from tpo_jax import rollout as rollout_lib
+from tpo_jax import search as search_lib
 
 
 @struct.dataclass
@@ -303,8 +304,6 @@ def make_train_step(
     raise ValueError(f"phases must be a non-empty subset of ['ppo', 'tpo'], got {phases}")
   branches = {"ppo": functools.partial(ppo_iteration, config, env, networks, optimizer)}
   if "tpo" in phases:
-    from tpo_jax import search as search_lib  # a pure-PPO program never builds the search
-
     search_fn = search_lib.make_search_fn(env, networks, config.search)
     tpo_optimizer = make_optimizer(config, config.tpo_learning_rate)
     branches["tpo"] = functools.partial(
