@@ -34,6 +34,7 @@ from tpo_jax import envs as envs_lib
 from tpo_jax import losses, normalizer
 from tpo_jax import networks as networks_lib
 from tpo_jax import rollout as rollout_lib
+from tpo_jax import search as search_lib
 
 
 @struct.dataclass
@@ -101,29 +102,6 @@ def make_optimizer(
 def make_networks(config: config_lib.Config, env: envs_lib.Env) -> networks_lib.Networks:
   return networks_lib.make_networks(
       env.observation_size, env.action_size, config.hidden_sizes, config.init_std
-  )
-
-
-def search_config(config: config_lib.Config):
-  from tpo_jax import search as search_lib
-
-  return search_lib.SearchConfig(
-      num_simulations=config.num_simulations,
-      num_actions=config.num_actions,
-      c_puct=config.c_puct,
-      dirichlet_alpha=config.dirichlet_alpha,
-      dirichlet_weight=config.dirichlet_weight,
-      discount=config.discount,
-      prior=config.prior,
-      expand=config.expand,
-      parallel_simulations=config.parallel_simulations,
-      virtual_loss=config.virtual_loss,
-      state_storage=config.state_storage,
-      temperature=config.temperature,
-      temperature_mode=config.temperature_mode,
-      q_transform=config.q_transform,
-      sigma_target=config.sigma_target,
-      clip_targets=config.clip_targets,
   )
 
 
@@ -326,9 +304,7 @@ def make_train_step(
     raise ValueError(f"phases must be a non-empty subset of ['ppo', 'tpo'], got {phases}")
   branches = {"ppo": functools.partial(ppo_iteration, config, env, networks, optimizer)}
   if "tpo" in phases:
-    from tpo_jax import search as search_lib  # a pure-PPO program never builds the search
-
-    search_fn = search_lib.make_search_fn(env, networks, search_config(config))
+    search_fn = search_lib.make_search_fn(env, networks, config.search)
     tpo_optimizer = make_optimizer(config, config.tpo_learning_rate)
     branches["tpo"] = functools.partial(
         tpo_iteration, config, env, networks, tpo_optimizer, search_fn)
