@@ -150,11 +150,12 @@ PRESETS: dict[str, dict[str, Any]] = {
 # Per-env diffs, by preset ("*" applies to every preset).
 ENV_DIFFS: dict[str, dict[str, dict[str, Any]]] = {
     # The proving ground (gymnax): the Gym tasks' own time limits.
-    "pendulum": {"*": {"episode_length": 200}},
+    "pendulum": {"*": {"episode_length": 200}, "smoke": {"episode_length": 32}},
     # 999-step episodes: 32 envs x 64 steps keeps T = 2048 and finishes an episode of every env
     # each 16 iterations (128 x 16 would take 62, so a 100-iteration run would end few).
     "mountaincar": {"*": {"episode_length": 999},
-                    "paper": {"num_envs": 32, "unroll_length": 64}},
+                    "paper": {"num_envs": 32, "unroll_length": 64},
+                    "smoke": {"episode_length": 32}},
     "point": {
         "*": {"episode_length": 50},
         "paper": {"total_steps": 2048 * 40, "num_envs": 64, "unroll_length": 32},
