@@ -22,9 +22,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
-import time
 
+import bench_search  # beside this script: the same raw rollout and timing
 import jax
 import jax.numpy as jnp
 
@@ -46,36 +45,15 @@ def _solver_override(env: envs.BraxEnv, iterations: int | None, ls_iterations: i
 
 
 def measure(env, batch: int, steps: int, repeats: int) -> dict:
-  keys = jax.random.split(jax.random.PRNGKey(0), batch)
-  states = jax.jit(jax.vmap(env.reset))(keys)
-  actions = jax.random.uniform(
-      jax.random.PRNGKey(1), (steps, batch, env.action_size), minval=-1.0, maxval=1.0
-  )
-
-  @jax.jit
-  def rollout(states, actions):
-    def body(s, a):
-      s = jax.vmap(env.step)(s, a)
-      return s, s.reward
-
-    return jax.lax.scan(body, states, actions)[1]
-
-  start = time.perf_counter()
-  rewards = jax.block_until_ready(rollout(states, actions))
-  compile_s = time.perf_counter() - start
-  times = []
-  for _ in range(repeats):
-    start = time.perf_counter()
-    jax.block_until_ready(rollout(states, actions))
-    times.append(time.perf_counter() - start)
-  seconds = statistics.median(times)
+  rollout, states, actions = bench_search.random_rollout(env, batch, steps, seed=0)
+  compile_s, seconds = bench_search._time(rollout, states, actions, repeats=repeats)
   return {
       "batch": batch,
       "steps": steps,
       "compile_s": round(compile_s, 2),
       "ms_per_step": 1e3 * seconds / steps,
       "env_steps_per_s": batch * steps / seconds,
-      "mean_reward": float(jnp.mean(rewards)),
+      "mean_reward": float(jnp.mean(rollout(states, actions))),
   }
 
 

@@ -60,12 +60,14 @@ def _time(fn, *args, repeats: int) -> tuple[float, float]:
   return first, statistics.median(times)
 
 
-def _raw_throughput(env, batch: int, num_steps: int, repeats: int) -> float:
-  """Env steps/s of a lax.scan of `num_steps` jax.vmap(env.step) on `batch` envs."""
-  keys = jax.random.split(jax.random.PRNGKey(1), batch)
+def random_rollout(env, batch: int, num_steps: int, seed: int = 1):
+  """(jitted rollout(states, actions) -> rewards [T, B], states [B], uniform actions [T, B, A]):
+  a lax.scan of `num_steps` jax.vmap(env.step), the raw physics without networks. Resets use
+  PRNGKey(seed), actions PRNGKey(seed + 1)."""
+  keys = jax.random.split(jax.random.PRNGKey(seed), batch)
   states = jax.jit(jax.vmap(env.reset))(keys)
   shape = (num_steps, batch, env.action_size)
-  actions = jax.random.uniform(jax.random.PRNGKey(2), shape, minval=-1.0)
+  actions = jax.random.uniform(jax.random.PRNGKey(seed + 1), shape, minval=-1.0)
 
   @jax.jit
   def rollout(states, actions):
@@ -75,6 +77,12 @@ def _raw_throughput(env, batch: int, num_steps: int, repeats: int) -> float:
 
     return jax.lax.scan(body, states, actions)[1]
 
+  return rollout, states, actions
+
+
+def _raw_throughput(env, batch: int, num_steps: int, repeats: int) -> float:
+  """Env steps/s of a lax.scan of `num_steps` jax.vmap(env.step) on `batch` envs."""
+  rollout, states, actions = random_rollout(env, batch, num_steps)
   _, seconds = _time(rollout, states, actions, repeats=repeats)
   return batch * num_steps / seconds
 

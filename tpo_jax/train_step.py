@@ -178,7 +178,7 @@ def _update_reward_stats(config, state: TrainState, tr: rollout_lib.Transition):
   return normalizer.update_rewards(state.reward_stats, tr.reward, tr.done, config.discount)
 
 
-def _finish(config, state: TrainState, key, params, opt_state, env_state, episodes,
+def _finish(state: TrainState, key, params, opt_state, env_state, episodes,
             tr: rollout_lib.Transition, reward_stats, replay, metrics):
   """The next TrainState after an iteration of either phase, and its metrics."""
   # The normaliser learns from this rollout's raw observations after the update, so every
@@ -225,7 +225,7 @@ def ppo_iteration(config, env, networks, optimizer, state: TrainState):
   params, opt_state, sgd_metrics = _sgd(
       lambda p, b: loss_fn(p, batch=b), optimizer, params, state.opt_state,
       data, key_sgd, config.num_epochs, config.minibatch_size)
-  return _finish(config, state, key, params, opt_state, env_state, episodes, tr, reward_stats,
+  return _finish(state, key, params, opt_state, env_state, episodes, tr, reward_stats,
                  state.replay, {**metrics, **sgd_metrics})
 
 
@@ -274,7 +274,7 @@ def tpo_iteration(config, env, networks, optimizer, search_fn, state: TrainState
       "search/chosen_visits": jnp.mean(tr.extras["chosen_visits"]),
       "search/sigma_ts": jnp.mean(tr.extras["sigma"]),
   }
-  return _finish(config, state, key, params, opt_state, env_state, episodes, tr, reward_stats,
+  return _finish(state, key, params, opt_state, env_state, episodes, tr, reward_stats,
                  replay, {**metrics, **sgd_metrics, **search_metrics})
 
 
