@@ -246,8 +246,9 @@ def variant(config: SearchConfig) -> Variant:
 
 def _select_round(tree: Tree, config: SearchConfig, v: Variant):
   """For one tree: P leaf edges, each selected with the previous ones pending. [P] each."""
+  transform = v.q_transform(tree, v.edges)  # the tree's Q statistics, once per round
   select = functools.partial(tree_lib.select, c_puct=config.c_puct, edges=v.edges,
-                             q_transform=v.q_transform)
+                             q_transform=lambda *_: transform)
   if config.parallel_simulations == 1:
     node, action, collision, _ = select(tree)
     return node[None], action[None], collision[None]
