@@ -180,7 +180,10 @@ class BraxEnv(Env):
   def __init__(self, name: str, brax_env: Any, episode_length: int = 1000):
     self.name = name
     self._env = brax_env
-    self.observation_size = int(brax_env.observation_size)
+    # brax's `observation_size` runs a whole reset op by op (over a minute on CPU for most
+    # tasks); its shape alone is the same, from tracing.
+    obs = jax.eval_shape(brax_env.reset, jax.ShapeDtypeStruct((2,), jnp.uint32)).obs
+    self.observation_size = int(obs.shape[-1])
     self.action_size = int(brax_env.action_size)
     self.episode_length = episode_length
     ctrl_range = brax_env.sys.actuator_ctrlrange

@@ -278,7 +278,8 @@ def make_dirs(path: str) -> None:
   """os.makedirs, and a probe write: a read-only or full disk is one line (TrainError)."""
   try:
     os.makedirs(path, exist_ok=True)
-    probe = os.path.join(path, ".write-test")
+    # A name of this process's own: processes sharing a run directory probe it at once.
+    probe = os.path.join(path, f".write-test-{os.getpid()}")
     with open(probe, "w") as f:
       f.write("ok")
     os.remove(probe)
@@ -598,8 +599,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.restore:  # fail before compiling on a bad checkpoint
       checkpoint_lib.read_meta(args.restore)
     parallel.resolve_num_devices(config)  # more devices than there are: refused here
-    created = None if os.path.isdir(run_dir) else run_dir
-    make_dirs(run_dir)
+    primary = _is_primary()  # process 0 alone makes the directory and writes its files
+    created = None if os.path.isdir(run_dir) or not primary else run_dir
+    if primary:
+      make_dirs(run_dir)
     restore = os.path.abspath(args.restore) if args.restore else args.record.get("restore")
     record = {"mode": args.mode, **({"restore": restore} if restore else {})}
     resumes = list(args.record.get("resumes", []))
@@ -610,8 +613,9 @@ def main(argv: list[str] | None = None) -> int:
           f: list(v) for f, v in args.resume_changes.items()}})
     if resumes:
       record["resumes"] = resumes
-    with open(os.path.join(run_dir, "config.json"), "w") as f:  # what --resume reads back
-      json.dump({**config.to_dict(), **record}, f, indent=2)
+    if primary:
+      with open(os.path.join(run_dir, "config.json"), "w") as f:  # what --resume reads back
+        json.dump({**config.to_dict(), **record}, f, indent=2)
   except (config_lib.ConfigError, TrainError, checkpoint_lib.CheckpointError) as e:
     _remove_if_empty(created)
     print(f"error: {e}", file=sys.stderr)
