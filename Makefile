@@ -16,7 +16,7 @@ PORT    ?= 6006
 SPEC    ?= experiments/table3.json
 RESULTS ?= $(wildcard experiments/results/*)
 
-.PHONY: train test lint eval sweep report tensorboard bench-ppo bench-search bench-scale clean
+.PHONY: train test test-all lint eval sweep report tensorboard bench-ppo bench-search bench-scale clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -29,9 +29,14 @@ train: $(STAMP)
 	  $(if $(MODE),--mode $(MODE)) $(if $(RESTORE),--restore $(RESTORE)) \
 	  $(if $(NAME),--name $(NAME)) $(ARGS)
 
+# Test modules are spread over one worker per core (pytest-xdist); a module's tests stay together,
+# so its fixtures are built once.
 test: $(STAMP)
 	$(BIN)/ruff check tpo_jax tests benchmarks experiments
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n auto --dist loadfile
+
+test-all: $(STAMP)
+	$(BIN)/python -m pytest -n auto --dist loadfile -m "slow or not slow"
 
 lint: $(STAMP)
 	$(BIN)/ruff check tpo_jax tests benchmarks experiments

@@ -43,8 +43,25 @@ def test_actions_are_clipped_and_scaled():
   np.testing.assert_allclose(env.scale_action(jnp.array([5.0, -0.5])), [1.0, -0.5])
 
 
-@pytest.mark.mjx
 @pytest.mark.parametrize("name", envs.MJX_ENVS)
+def test_every_mjx_env_has_the_papers_action_space(name):
+  """Loading builds the MJX model and traces reset (no compile): a few seconds per task."""
+  env = envs.load(name)
+  low, high = envs.PAPER_SIZES[name][1], envs.PAPER_SIZES[name][2]
+  assert env.action_size == low
+  np.testing.assert_allclose(env.ctrl_high, high, rtol=1e-6)
+  assert env.observation_size > 0
+
+
+# Stepping compiles MJX (15-30 s per task on CPU): the default run steps the headline task and
+# the one we build ourselves (test_evaluate.py plays hopper episodes); `make test-all` steps all.
+_STEPPED_BY_DEFAULT = ("ant", "swimmer")
+
+
+@pytest.mark.mjx
+@pytest.mark.parametrize("name", [
+    name if name in _STEPPED_BY_DEFAULT else pytest.param(name, marks=pytest.mark.slow)
+    for name in envs.MJX_ENVS])
 def test_mjx_env_resets_and_steps_under_jit(name):
   env = envs.load(name)
   b = 2
@@ -58,9 +75,6 @@ def test_mjx_env_resets_and_steps_under_jit(name):
   assert s.obs.shape == (b, env.observation_size)
   assert np.all(np.isfinite(s.obs)) and np.all(np.isfinite(s.reward))
   np.testing.assert_array_equal(s.time, [2, 2])
-  low, high = envs.PAPER_SIZES[name][1], envs.PAPER_SIZES[name][2]
-  assert env.action_size == low
-  np.testing.assert_allclose(env.ctrl_high, high, rtol=1e-6)
 
 
 def test_pendulum_matches_the_gym_task():
