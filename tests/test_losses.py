@@ -49,6 +49,21 @@ def test_clipped_value_error_by_hand():
   np.testing.assert_allclose(e, [3.24, 3.61], rtol=1e-6)
 
 
+def test_explained_variance_by_hand():
+  targets = jnp.array([1.0, 2.0, 3.0, 4.0])  # variance 1.25
+  np.testing.assert_allclose(losses.explained_variance(targets, targets), 1.0)
+  np.testing.assert_allclose(losses.explained_variance(jnp.full(4, 2.5), targets), 0.0, atol=1e-7)
+  # Residuals [1, -1, 1, -1]: variance 1, so 1 - 1 / 1.25 = 0.2.
+  np.testing.assert_allclose(
+      losses.explained_variance(targets - jnp.array([1.0, -1.0, 1.0, -1.0]), targets), 0.2,
+      rtol=1e-6)
+  # Masked samples do not count: the last one is garbage, the rest are perfect.
+  values = jnp.array([1.0, 2.0, 3.0, 100.0])
+  np.testing.assert_allclose(
+      losses.explained_variance(values, targets, jnp.array([1.0, 1.0, 1.0, 0.0])), 1.0)
+  assert float(losses.explained_variance(jnp.zeros(3), jnp.ones(3))) == 0.0  # constant targets
+
+
 class _FixedPolicy:
   """A stand-in Networks object whose policy/value outputs are fixed arrays (params ignored)."""
 

@@ -153,9 +153,10 @@ def test_tpo_improves_on_the_ppo_checkpoint_it_starts_from():
   assert after > before + 0.3, (before, after)
 
 
-@pytest.mark.xfail(strict=True, reason="known shortfall (docs/fidelity.md): from a PPO policy "
-                   "whose std is still ~1, the default TPO phase (sigma_TS = the policy's std, "
-                   "min-max Q) keeps the std at ~1 and its mean degrades: -1.2 -> -14.9 measured")
+@pytest.mark.xfail(strict=True, reason="known shortfall (docs/fidelity.md): after 6 PPO "
+                   "iterations the critic explains none of the return's variance (-0.26), the "
+                   "search ranks children by r + gamma v(s') and the default TPO phase degrades "
+                   "the mean: -1.36 -> -21.5 measured (PPO continued: -0.22)")
 def test_default_tpo_improves_on_a_lightly_trained_point_policy():
   before, after = _tpo_gain_on_point()
   assert after > before + 0.3, (before, after)
@@ -232,7 +233,8 @@ def test_tpo_from_a_saved_pendulum_checkpoint_keeps_its_std(pendulum_guard):
 
 @pytest.mark.xfail(strict=True, reason="known shortfall (docs/fidelity.md): from this lightly "
                    "trained checkpoint (-813 train return) 8 TPO iterations lower the "
-                   "deterministic return, -243 -> -306 measured; strict, so a fix shows up")
+                   "deterministic return, -243 -> -594 measured (PPO continued 8 iterations "
+                   "lowers it too, to -432); strict, so a fix shows up")
 def test_tpo_from_a_saved_pendulum_checkpoint_keeps_its_deterministic_return(pendulum_guard):
   (_, ret_before), (_, ret_after) = pendulum_guard
   assert ret_after >= ret_before, (ret_before, ret_after)

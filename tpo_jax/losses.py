@@ -50,6 +50,21 @@ def gae(
   return advantages, advantages + values
 
 
+def explained_variance(values: jax.Array, targets: jax.Array,
+                       weight: jax.Array | None = None) -> jax.Array:
+  """1 - Var[target - v] / Var[target] over the samples ([...] each; `weight` 0/1 masks some).
+
+  1 is a perfect critic, 0 one no better than a constant, below 0 worse. The TPO phase's search
+  ranks children by r + gamma v(s'), so this says whether v can guide it (paper, Figure 3).
+  """
+  w = jnp.ones_like(targets) if weight is None else weight
+  n = jnp.maximum(jnp.sum(w), 1.0)
+  var = lambda x: jnp.sum(w * jnp.square(x - jnp.sum(w * x) / n)) / n
+  var_target = var(targets)
+  return jnp.where(var_target > 0, 1.0 - var(targets - values) / jnp.maximum(var_target, 1e-12),
+                   0.0)
+
+
 def clipped_value_error(
     values: jax.Array, old_values: jax.Array, targets: jax.Array, clip_eps: float
 ) -> jax.Array:

@@ -225,8 +225,9 @@ def ppo_iteration(config, env, networks, optimizer, state: TrainState):
   params, opt_state, sgd_metrics = _sgd(
       lambda p, b: loss_fn(p, batch=b), optimizer, params, state.opt_state,
       data, key_sgd, config.num_epochs, config.minibatch_size)
+  critic = {"value/explained_variance": losses.explained_variance(tr.value, targets)}
   return _finish(state, key, params, opt_state, env_state, episodes, tr, reward_stats,
-                 state.replay, {**metrics, **sgd_metrics})
+                 state.replay, {**metrics, **sgd_metrics, **critic})
 
 
 def tpo_data(config, networks, params, obs_stats, reward_stats, replay: Replay) -> losses.TPOBatch:
@@ -273,6 +274,8 @@ def tpo_iteration(config, env, networks, optimizer, search_fn, state: TrainState
       "search/root_value": jnp.mean(tr.extras["root_value"]),
       "search/chosen_visits": jnp.mean(tr.extras["chosen_visits"]),
       "search/sigma_ts": jnp.mean(tr.extras["sigma"]),
+      "value/explained_variance": losses.explained_variance(data.value, data.target,
+                                                            data.weight),
   }
   return _finish(state, key, params, opt_state, env_state, episodes, tr, reward_stats,
                  replay, {**metrics, **sgd_metrics, **search_metrics})
