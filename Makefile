@@ -16,7 +16,7 @@ PORT    ?= 6006
 SPEC    ?= experiments/table3.json
 RESULTS ?= $(wildcard experiments/results/*)
 
-.PHONY: train test test-all lint eval sweep report tensorboard bench-ppo bench-search bench-scale clean
+.PHONY: train test test-all lint format eval sweep report tensorboard bench-ppo bench-search bench-scale clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -33,6 +33,7 @@ train: $(STAMP)
 # so its fixtures are built once.
 test: $(STAMP)
 	$(BIN)/ruff check tpo_jax tests benchmarks experiments
+	$(BIN)/ruff format --check tpo_jax tests benchmarks experiments
 	$(BIN)/python -m pytest -n auto --dist loadfile
 
 test-all: $(STAMP)
@@ -40,6 +41,10 @@ test-all: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check tpo_jax tests benchmarks experiments
+	$(BIN)/ruff format --check tpo_jax tests benchmarks experiments
+
+format: $(STAMP)
+	$(BIN)/ruff format tpo_jax tests benchmarks experiments
 
 eval: $(STAMP)
 	$(if $(RUN),,$(error usage: make eval RUN=runs/<name> [ARGS="--episodes 10 --render episode.html"]))

@@ -48,12 +48,12 @@ def measure(env, batch: int, steps: int, repeats: int) -> dict:
   rollout, states, actions = bench_search.random_rollout(env, batch, steps, seed=0)
   compile_s, seconds = bench_search._time(rollout, states, actions, repeats=repeats)
   return {
-      "batch": batch,
-      "steps": steps,
-      "compile_s": round(compile_s, 2),
-      "ms_per_step": 1e3 * seconds / steps,
-      "env_steps_per_s": batch * steps / seconds,
-      "mean_reward": float(jnp.mean(rollout(states, actions))),
+    "batch": batch,
+    "steps": steps,
+    "compile_s": round(compile_s, 2),
+    "ms_per_step": 1e3 * seconds / steps,
+    "env_steps_per_s": batch * steps / seconds,
+    "mean_reward": float(jnp.mean(rollout(states, actions))),
   }
 
 
@@ -78,13 +78,13 @@ def main() -> None:
     solver = {}
   for batch in args.batch:
     row = {
-        "env": args.env,
-        "label": args.label,
-        "device": str(jax.devices()[0].device_kind),
-        "jax": jax.__version__,
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        **solver,
-        **measure(env, batch, args.steps, args.repeats),
+      "env": args.env,
+      "label": args.label,
+      "device": str(jax.devices()[0].device_kind),
+      "jax": jax.__version__,
+      "xla_flags": os.environ.get("XLA_FLAGS", ""),
+      **solver,
+      **measure(env, batch, args.steps, args.repeats),
     }
     print(json.dumps(row))
     if args.out:

@@ -82,8 +82,12 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--env", default="ant")
   p.add_argument("--num_envs", type=int, default=2048)
   p.add_argument("--unroll_length", type=int, default=16)
-  p.add_argument("--minibatch_size", type=int, default=2048,
-                 help="transitions per SGD step (ours); brax gets the same number of minibatches")
+  p.add_argument(
+    "--minibatch_size",
+    type=int,
+    default=2048,
+    help="transitions per SGD step (ours); brax gets the same number of minibatches",
+  )
   p.add_argument("--num_epochs", type=int, default=4)
   p.add_argument("--iterations", type=int, default=20, help="timed training iterations per side")
   p.add_argument("--seed", type=int, default=0)
@@ -93,20 +97,28 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def make_config(args) -> config_lib.Config:
-  overrides = {"num_envs": args.num_envs, "unroll_length": args.unroll_length,
-               "minibatch_size": args.minibatch_size, "num_epochs": args.num_epochs,
-               "seed": args.seed}
+  overrides = {
+    "num_envs": args.num_envs,
+    "unroll_length": args.unroll_length,
+    "minibatch_size": args.minibatch_size,
+    "num_epochs": args.num_epochs,
+    "seed": args.seed,
+  }
   config = config_lib.make(args.env, "fast", overrides)
   if args.iterations < 1:
     raise BenchError(f"--iterations must be >= 1, got {args.iterations}")
   if not args.skip_brax:
     if args.env not in envs_lib.MJX_ENVS:
-      raise BenchError(f"brax's PPO needs an MJX env ({', '.join(envs_lib.MJX_ENVS)}); "
-                       f"got {args.env!r} (or pass --skip_brax)")
+      raise BenchError(
+        f"brax's PPO needs an MJX env ({', '.join(envs_lib.MJX_ENVS)}); "
+        f"got {args.env!r} (or pass --skip_brax)"
+      )
     if config.num_envs % config.num_minibatches:
-      raise BenchError(f"num_minibatches {config.num_minibatches} (= num_envs*unroll_length/"
-                       f"minibatch_size) must divide num_envs {config.num_envs} for brax's "
-                       f"batch_size = num_envs/num_minibatches")
+      raise BenchError(
+        f"num_minibatches {config.num_minibatches} (= num_envs*unroll_length/"
+        f"minibatch_size) must divide num_envs {config.num_envs} for brax's "
+        f"batch_size = num_envs/num_minibatches"
+      )
   return config
 
 
@@ -138,14 +150,14 @@ def bench_ours(config: config_lib.Config, env: envs_lib.Env, iterations: int) ->
 
   steps = iterations * config.horizon
   return {
-      "steps_per_s": steps / seconds,
-      "seconds": seconds,
-      "iterations": iterations,
-      "env_steps": steps,
-      "compile_s": max(warmup_s - seconds / iterations, 0.0),
-      "warmup_s": warmup_s,
-      "init_s": init_s,
-      "return": float(metrics["train/return"]),
+    "steps_per_s": steps / seconds,
+    "seconds": seconds,
+    "iterations": iterations,
+    "env_steps": steps,
+    "compile_s": max(warmup_s - seconds / iterations, 0.0),
+    "warmup_s": warmup_s,
+    "init_s": init_s,
+    "return": float(metrics["train/return"]),
   }
 
 
@@ -209,33 +221,36 @@ def bench_brax(config: config_lib.Config, env: envs_lib.Env, iterations: int) ->
     calls.append((int(step), float(metrics["training/walltime"]), time.perf_counter()))
 
   network_factory = functools.partial(
-      ppo_networks.make_ppo_networks, policy_hidden_layer_sizes=config.hidden_sizes,
-      value_hidden_layer_sizes=config.hidden_sizes, activation=linen.tanh)
+    ppo_networks.make_ppo_networks,
+    policy_hidden_layer_sizes=config.hidden_sizes,
+    value_hidden_layer_sizes=config.hidden_sizes,
+    activation=linen.tanh,
+  )
   start = time.perf_counter()
   ppo_train.train(
-      environment=env._env,  # the brax PipelineEnv our `BraxEnv` wraps; brax wraps it itself
-      num_timesteps=epochs * per_epoch * horizon,
-      episode_length=config.episode_length,
-      num_envs=config.num_envs,
-      unroll_length=config.unroll_length,
-      batch_size=config.num_envs // num_minibatches,
-      num_minibatches=num_minibatches,
-      num_updates_per_batch=config.num_epochs,
-      normalize_observations=True,
-      learning_rate=config.learning_rate,
-      entropy_cost=0.0,
-      discounting=config.discount,
-      gae_lambda=config.gae_lambda,
-      clipping_epsilon=config.clip_eps,
-      max_grad_norm=config.max_grad_norm,
-      normalize_advantage=config.normalize_advantages,
-      vf_loss_coefficient=config.value_coef,
-      network_factory=network_factory,
-      seed=config.seed,
-      num_evals=epochs + 1,  # brax runs num_evals - 1 epochs
-      num_eval_envs=1,
-      run_evals=False,
-      progress_fn=progress_fn,
+    environment=env._env,  # the brax PipelineEnv our `BraxEnv` wraps; brax wraps it itself
+    num_timesteps=epochs * per_epoch * horizon,
+    episode_length=config.episode_length,
+    num_envs=config.num_envs,
+    unroll_length=config.unroll_length,
+    batch_size=config.num_envs // num_minibatches,
+    num_minibatches=num_minibatches,
+    num_updates_per_batch=config.num_epochs,
+    normalize_observations=True,
+    learning_rate=config.learning_rate,
+    entropy_cost=0.0,
+    discounting=config.discount,
+    gae_lambda=config.gae_lambda,
+    clipping_epsilon=config.clip_eps,
+    max_grad_norm=config.max_grad_norm,
+    normalize_advantage=config.normalize_advantages,
+    vf_loss_coefficient=config.value_coef,
+    network_factory=network_factory,
+    seed=config.seed,
+    num_evals=epochs + 1,  # brax runs num_evals - 1 epochs
+    num_eval_envs=1,
+    run_evals=False,
+    progress_fn=progress_fn,
   )
   total_s = time.perf_counter() - start
   if len(calls) != epochs:
@@ -246,21 +261,23 @@ def bench_brax(config: config_lib.Config, env: envs_lib.Env, iterations: int) ->
   seconds = wall1 - wall0
   steady_epoch_s = seconds / intervals
   if max(epoch_s[1:]) > 1.5 * statistics.median(epoch_s[1:]):
-    print(f"warning: uneven brax epochs {[round(s, 3) for s in epoch_s]} s (a recompile?)",
-          file=sys.stderr)
+    print(
+      f"warning: uneven brax epochs {[round(s, 3) for s in epoch_s]} s (a recompile?)",
+      file=sys.stderr,
+    )
   return {
-      "steps_per_s": (step1 - step0) / seconds,
-      "seconds": seconds,
-      "iterations": intervals * per_epoch,
-      "env_steps": step1 - step0,
-      "compile_s": max(epoch_s[0] - steady_epoch_s, 0.0),
-      "steps_per_s_host_wall": (step1 - step0) / (host1 - host0),
-      "epoch_s": epoch_s,
-      "iterations_per_epoch": per_epoch,
-      "total_s": total_s,
-      "batch_size": config.num_envs // num_minibatches,
-      "num_minibatches": num_minibatches,
-      "patched_jax": patched,
+    "steps_per_s": (step1 - step0) / seconds,
+    "seconds": seconds,
+    "iterations": intervals * per_epoch,
+    "env_steps": step1 - step0,
+    "compile_s": max(epoch_s[0] - steady_epoch_s, 0.0),
+    "steps_per_s_host_wall": (step1 - step0) / (host1 - host0),
+    "epoch_s": epoch_s,
+    "iterations_per_epoch": per_epoch,
+    "total_s": total_s,
+    "batch_size": config.num_envs // num_minibatches,
+    "num_minibatches": num_minibatches,
+    "patched_jax": patched,
   }
 
 
@@ -274,14 +291,37 @@ def _fmt(x, digits=0) -> str:
 
 def table(result: dict) -> str:
   ours, brax = result["ours"], result.get("brax")
-  header = ["device", "env", "num_envs", "unroll", "minibatches", "epochs", "ours steps/s",
-            "brax steps/s", "ours/brax", "ours compile s", "brax compile s"]
-  row = [result["device"], result["env"], str(result["num_envs"]), str(result["unroll_length"]),
-         str(result["num_minibatches"]), str(result["num_epochs"]), _fmt(ours["steps_per_s"]),
-         _fmt(brax and brax["steps_per_s"]), _fmt(result["ratio"], 2),
-         _fmt(ours["compile_s"], 1), _fmt(brax and brax["compile_s"], 1)]
-  lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|",
-           "| " + " | ".join(row) + " |"]
+  header = [
+    "device",
+    "env",
+    "num_envs",
+    "unroll",
+    "minibatches",
+    "epochs",
+    "ours steps/s",
+    "brax steps/s",
+    "ours/brax",
+    "ours compile s",
+    "brax compile s",
+  ]
+  row = [
+    result["device"],
+    result["env"],
+    str(result["num_envs"]),
+    str(result["unroll_length"]),
+    str(result["num_minibatches"]),
+    str(result["num_epochs"]),
+    _fmt(ours["steps_per_s"]),
+    _fmt(brax and brax["steps_per_s"]),
+    _fmt(result["ratio"], 2),
+    _fmt(ours["compile_s"], 1),
+    _fmt(brax and brax["compile_s"], 1),
+  ]
+  lines = [
+    "| " + " | ".join(header) + " |",
+    "|" + "|".join("---" for _ in header) + "|",
+    "| " + " | ".join(row) + " |",
+  ]
   return "\n".join(lines)
 
 
@@ -294,39 +334,44 @@ def main(argv: list[str] | None = None) -> int:
     return 2
   env = envs_lib.load(config.env, config.episode_length)
   device = jax.devices()[0]
-  print(f"device {device.device_kind} ({device.platform}), jax {jax.__version__}, env {config.env}"
-        f", T = {config.num_envs} x {config.unroll_length}, {config.num_minibatches} minibatches "
-        f"of {config.minibatch_size}, {config.num_epochs} epochs, {args.iterations} iterations",
-        file=sys.stderr)
+  print(
+    f"device {device.device_kind} ({device.platform}), jax {jax.__version__}, env {config.env}"
+    f", T = {config.num_envs} x {config.unroll_length}, {config.num_minibatches} minibatches "
+    f"of {config.minibatch_size}, {config.num_epochs} epochs, {args.iterations} iterations",
+    file=sys.stderr,
+  )
 
   ours = bench_ours(config, env, args.iterations)
-  print(f"ours: {ours['steps_per_s']:,.0f} steps/s (compile {ours['compile_s']:.1f} s)",
-        file=sys.stderr)
+  print(
+    f"ours: {ours['steps_per_s']:,.0f} steps/s (compile {ours['compile_s']:.1f} s)", file=sys.stderr
+  )
   brax = None
   if not args.skip_brax:
     brax = bench_brax(config, env, args.iterations)
-    print(f"brax: {brax['steps_per_s']:,.0f} steps/s (compile {brax['compile_s']:.1f} s)",
-          file=sys.stderr)
+    print(
+      f"brax: {brax['steps_per_s']:,.0f} steps/s (compile {brax['compile_s']:.1f} s)",
+      file=sys.stderr,
+    )
 
   import brax as brax_pkg
 
   result = {
-      "device": device.device_kind,
-      "platform": device.platform,
-      "jax": jax.__version__,
-      "brax_version": brax_pkg.__version__,
-      "matmul_precision": os.environ.get("JAX_DEFAULT_MATMUL_PRECISION"),
-      "env": config.env,
-      "num_envs": config.num_envs,
-      "unroll_length": config.unroll_length,
-      "minibatch_size": config.minibatch_size,
-      "num_minibatches": config.num_minibatches,
-      "num_epochs": config.num_epochs,
-      "hidden_sizes": list(config.hidden_sizes),
-      "iterations": args.iterations,
-      "ours": ours,
-      "brax": brax,
-      "ratio": ours["steps_per_s"] / brax["steps_per_s"] if brax else None,
+    "device": device.device_kind,
+    "platform": device.platform,
+    "jax": jax.__version__,
+    "brax_version": brax_pkg.__version__,
+    "matmul_precision": os.environ.get("JAX_DEFAULT_MATMUL_PRECISION"),
+    "env": config.env,
+    "num_envs": config.num_envs,
+    "unroll_length": config.unroll_length,
+    "minibatch_size": config.minibatch_size,
+    "num_minibatches": config.num_minibatches,
+    "num_epochs": config.num_epochs,
+    "hidden_sizes": list(config.hidden_sizes),
+    "iterations": args.iterations,
+    "ours": ours,
+    "brax": brax,
+    "ratio": ours["steps_per_s"] / brax["steps_per_s"] if brax else None,
   }
   print(table(result))
   if args.out:

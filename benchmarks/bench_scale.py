@@ -84,14 +84,20 @@ def make_config(args, env: str, phase: str, num_devices: int) -> config_lib.Conf
   num_envs = num_devices * per_device
   horizon = num_envs * args.unroll_length
   if horizon % args.num_minibatches:
-    raise BenchError(f"num_minibatches {args.num_minibatches} must divide the horizon "
-                     f"{num_envs} x {args.unroll_length} = {horizon} ({phase}, D={num_devices})")
+    raise BenchError(
+      f"num_minibatches {args.num_minibatches} must divide the horizon "
+      f"{num_envs} x {args.unroll_length} = {horizon} ({phase}, D={num_devices})"
+    )
   overrides = {
-      "num_envs": num_envs, "unroll_length": args.unroll_length,
-      "minibatch_size": horizon // args.num_minibatches, "num_devices": num_devices,
-      "total_steps": horizon * (args.iterations + 1), "seed": args.seed,
-      "num_simulations": args.num_simulations, "num_actions": args.num_actions,
-      "parallel_simulations": args.parallel_simulations,
+    "num_envs": num_envs,
+    "unroll_length": args.unroll_length,
+    "minibatch_size": horizon // args.num_minibatches,
+    "num_devices": num_devices,
+    "total_steps": horizon * (args.iterations + 1),
+    "seed": args.seed,
+    "num_simulations": args.num_simulations,
+    "num_actions": args.num_actions,
+    "parallel_simulations": args.parallel_simulations,
   }
   if args.num_epochs is not None:
     overrides["num_epochs"] = args.num_epochs
@@ -118,11 +124,11 @@ def measure(config: config_lib.Config, env: envs_lib.Env, phase: str, iterations
   seconds = time.perf_counter() - start
   steps = iterations * config.horizon
   return {
-      "steps_per_s": steps / seconds,
-      "iteration_s": seconds / iterations,
-      "compile_s": max(warmup_s - seconds / iterations, 0.0),
-      "env_steps": steps,
-      "nonfinite_resets": float(metrics["rollout/nonfinite_resets"]),
+    "steps_per_s": steps / seconds,
+    "iteration_s": seconds / iterations,
+    "compile_s": max(warmup_s - seconds / iterations, 0.0),
+    "env_steps": steps,
+    "nonfinite_resets": float(metrics["rollout/nonfinite_resets"]),
   }
 
 
@@ -137,16 +143,39 @@ def add_efficiency(rows: list[dict]) -> None:
 
 
 def table(rows: list[dict]) -> str:
-  header = ["device", "env", "phase", "D", "envs (per device)", "minibatch", "S x K (P)",
-            "iteration s", "env steps/s", "efficiency", "compile s"]
+  header = [
+    "device",
+    "env",
+    "phase",
+    "D",
+    "envs (per device)",
+    "minibatch",
+    "S x K (P)",
+    "iteration s",
+    "env steps/s",
+    "efficiency",
+    "compile s",
+  ]
   lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
   for r in rows:
-    search = (f"{r['num_simulations']} x {r['num_actions']} ({r['parallel_simulations']})"
-              if r["phase"] == "tpo" else "-")
-    cells = [r["device"], r["env"], r["phase"], str(r["devices"]),
-             f"{r['num_envs']:,} ({r['num_envs'] // r['devices']:,})", f"{r['minibatch_size']:,}",
-             search, f"{r['iteration_s']:.3f}", f"{r['steps_per_s']:,.0f}",
-             f"{r['efficiency']:.2f}", f"{r['compile_s']:.1f}"]
+    search = (
+      f"{r['num_simulations']} x {r['num_actions']} ({r['parallel_simulations']})"
+      if r["phase"] == "tpo"
+      else "-"
+    )
+    cells = [
+      r["device"],
+      r["env"],
+      r["phase"],
+      str(r["devices"]),
+      f"{r['num_envs']:,} ({r['num_envs'] // r['devices']:,})",
+      f"{r['minibatch_size']:,}",
+      search,
+      f"{r['iteration_s']:.3f}",
+      f"{r['steps_per_s']:,.0f}",
+      f"{r['efficiency']:.2f}",
+      f"{r['compile_s']:.1f}",
+    ]
     lines.append("| " + " | ".join(cells) + " |")
   return "\n".join(lines)
 
@@ -164,16 +193,23 @@ def main(argv: list[str] | None = None) -> int:
       raise BenchError(f"none of --devices {args.devices} fits the {available} local device(s)")
     if set(phases) - set(PHASES) or not phases:
       raise BenchError(f"--phases must be a subset of {', '.join(PHASES)}, got {args.phases!r}")
-    configs = {(env, phase, d): make_config(args, env, phase, d)
-               for env in _names(args.env) for phase in phases for d in counts}
+    configs = {
+      (env, phase, d): make_config(args, env, phase, d)
+      for env in _names(args.env)
+      for phase in phases
+      for d in counts
+    }
   except (config_lib.ConfigError, BenchError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
   skipped = [d for d in wanted if d not in counts]
   device = jax.devices()[0]
   note = f" (skipped {skipped}: not enough devices)" if skipped else ""
-  print(f"device {device.device_kind} ({device.platform}) x {available}, jax {jax.__version__}; "
-        f"measuring D = {counts}{note}", file=sys.stderr)
+  print(
+    f"device {device.device_kind} ({device.platform}) x {available}, jax {jax.__version__}; "
+    f"measuring D = {counts}{note}",
+    file=sys.stderr,
+  )
 
   rows = []
   for env_name in _names(args.env):
@@ -183,27 +219,47 @@ def main(argv: list[str] | None = None) -> int:
         config = configs[(env_name, phase, d)]
         env = env or envs_lib.load(env_name, config.episode_length)
         result = measure(config, env, phase, args.iterations)
-        rows.append({
-            "device": device.device_kind, "env": env_name, "phase": phase, "devices": d,
-            "num_envs": config.num_envs, "unroll_length": config.unroll_length,
-            "minibatch_size": config.minibatch_size, "num_minibatches": config.num_minibatches,
-            "num_epochs": config.num_epochs, "num_simulations": config.num_simulations,
+        rows.append(
+          {
+            "device": device.device_kind,
+            "env": env_name,
+            "phase": phase,
+            "devices": d,
+            "num_envs": config.num_envs,
+            "unroll_length": config.unroll_length,
+            "minibatch_size": config.minibatch_size,
+            "num_minibatches": config.num_minibatches,
+            "num_epochs": config.num_epochs,
+            "num_simulations": config.num_simulations,
             "num_actions": config.num_actions,
-            "parallel_simulations": config.parallel_simulations, **result,
-        })
-        print(f"{env_name} {phase} D={d}: {result['steps_per_s']:,.0f} steps/s "
-              f"({result['iteration_s']:.3f} s/iteration, compile {result['compile_s']:.1f} s)",
-              file=sys.stderr)
+            "parallel_simulations": config.parallel_simulations,
+            **result,
+          }
+        )
+        print(
+          f"{env_name} {phase} D={d}: {result['steps_per_s']:,.0f} steps/s "
+          f"({result['iteration_s']:.3f} s/iteration, compile {result['compile_s']:.1f} s)",
+          file=sys.stderr,
+        )
   add_efficiency(rows)
   print(table(rows))
   if args.out:
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
-      json.dump({"device": device.device_kind, "platform": device.platform,
-                 "local_devices": available, "jax": jax.__version__,
-                 "matmul_precision": os.environ.get("JAX_DEFAULT_MATMUL_PRECISION"),
-                 "iterations": args.iterations, "skipped_devices": skipped, "rows": rows},
-                f, indent=2)
+      json.dump(
+        {
+          "device": device.device_kind,
+          "platform": device.platform,
+          "local_devices": available,
+          "jax": jax.__version__,
+          "matmul_precision": os.environ.get("JAX_DEFAULT_MATMUL_PRECISION"),
+          "iterations": args.iterations,
+          "skipped_devices": skipped,
+          "rows": rows,
+        },
+        f,
+        indent=2,
+      )
   return 0
 
 

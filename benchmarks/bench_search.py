@@ -97,12 +97,12 @@ def memory(env, config: SearchConfig) -> dict:
   search_fn = search_lib.make_search_fn(env, net, config)
   tree = jax.eval_shape(search_fn, params, stats, roots, jax.random.PRNGKey(0)).tree
   return {
-      "env": env.name,
-      "expand": config.expand,
-      "storage": config.state_storage,
-      "state_bytes": _tree_bytes(jax.eval_shape(env.reset, jax.random.PRNGKey(0))),
-      "tree_bytes_per_env": _tree_bytes(tree) / batch_size,
-      "states_bytes_per_env": _tree_bytes(tree.states) / batch_size,
+    "env": env.name,
+    "expand": config.expand,
+    "storage": config.state_storage,
+    "state_bytes": _tree_bytes(jax.eval_shape(env.reset, jax.random.PRNGKey(0))),
+    "tree_bytes_per_env": _tree_bytes(tree) / batch_size,
+    "states_bytes_per_env": _tree_bytes(tree.states) / batch_size,
   }
 
 
@@ -126,22 +126,22 @@ def bench(env, config: SearchConfig, batch_size: int, args) -> dict:
   raw_batch = batch_size * p * (1 if config.lazy else k)
   raw = _raw_throughput(env, raw_batch, args.raw_steps, args.repeats)
   return {
-      "env": env.name,
-      "device": str(jax.devices()[0].device_kind),
-      "batch": batch_size,
-      "simulations": config.num_simulations,
-      "actions": k,
-      "parallel": p,
-      "expand": config.expand,
-      "storage": config.state_storage,
-      "compile_s": first,
-      "latency_ms": latency * 1e3,
-      "search_steps_per_s": steps / latency,
-      "raw_batch": raw_batch,
-      "raw_steps_per_s": raw,
-      "ratio": steps / latency / raw,
-      "tree_bytes_per_env": _tree_bytes(tree) / batch_size,
-      "state_bytes": state_bytes,
+    "env": env.name,
+    "device": str(jax.devices()[0].device_kind),
+    "batch": batch_size,
+    "simulations": config.num_simulations,
+    "actions": k,
+    "parallel": p,
+    "expand": config.expand,
+    "storage": config.state_storage,
+    "compile_s": first,
+    "latency_ms": latency * 1e3,
+    "search_steps_per_s": steps / latency,
+    "raw_batch": raw_batch,
+    "raw_steps_per_s": raw,
+    "ratio": steps / latency / raw,
+    "tree_bytes_per_env": _tree_bytes(tree) / batch_size,
+    "state_bytes": state_bytes,
   }
 
 
@@ -195,12 +195,12 @@ def quality(env, config: SearchConfig, batch_size: int, seed: int) -> dict:
 
   (search_return, mean_return, best_return), fraction = episode(jax.random.PRNGKey(seed))
   return {
-      "parallel": config.parallel_simulations,
-      "virtual_loss": config.virtual_loss,
-      "search_return": float(search_return),
-      "policy_mean_return": float(mean_return),
-      "optimal_return": float(best_return),
-      "best_child_visit_fraction": float(fraction),
+    "parallel": config.parallel_simulations,
+    "virtual_loss": config.virtual_loss,
+    "search_return": float(search_return),
+    "policy_mean_return": float(mean_return),
+    "optimal_return": float(best_return),
+    "best_child_visit_fraction": float(fraction),
   }
 
 
@@ -231,14 +231,16 @@ def agreement(env, base: SearchConfig, parallels: list[int], batch_size: int, se
     out = ref if p == 1 else run(p)
     visits = out.visits / jnp.sum(out.visits, -1, keepdims=True)
     ref_visits = ref.visits / jnp.sum(ref.visits, -1, keepdims=True)
-    rows.append({
+    rows.append(
+      {
         "env": env.name,
         "parallel": p,
         "rounds": base.num_simulations // p,
         "same_played_child": float(jnp.mean(out.action_index == ref.action_index)),
         "visits_tv_distance": float(jnp.mean(0.5 * jnp.sum(jnp.abs(visits - ref_visits), -1))),
         "mu_ts_error_in_std": float(jnp.mean(jnp.abs(out.mean - ref.mean)) / std),
-    })
+      }
+    )
   return rows
 
 
@@ -270,11 +272,18 @@ def main(argv=None):
   parser.add_argument("--virtual-loss", type=float, default=SearchConfig.virtual_loss)
   parser.add_argument("--repeats", type=int, default=5)
   parser.add_argument("--raw-steps", type=int, default=20)
-  parser.add_argument("--q-transform", choices=["minmax", "none"], default="minmax",
-                      help="Q in PUCT (training's default: minmax)")
+  parser.add_argument(
+    "--q-transform",
+    choices=["minmax", "none"],
+    default="minmax",
+    help="Q in PUCT (training's default: minmax)",
+  )
   parser.add_argument("--quality", action="store_true", help="search quality against P (point)")
-  parser.add_argument("--agreement", action="store_true",
-                      help="played child / visits / mu_TS of each P against P = 1, same draws")
+  parser.add_argument(
+    "--agreement",
+    action="store_true",
+    help="played child / visits / mu_TS of each P against P = 1, same draws",
+  )
   parser.add_argument("--memory", action="store_true", help="tree bytes per env only (no run)")
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--out", default=None, help="write the rows as JSON here")
@@ -282,14 +291,14 @@ def main(argv=None):
 
   env = envs.load(args.env)
   base = SearchConfig(
-      num_simulations=args.sims,
-      num_actions=args.actions,
-      expand=args.expand,
-      state_storage=args.storage,
-      c_puct=args.c_puct,
-      virtual_loss=args.virtual_loss,
-      temperature_mode="greedy",
-      q_transform=args.q_transform,
+    num_simulations=args.sims,
+    num_actions=args.actions,
+    expand=args.expand,
+    state_storage=args.storage,
+    c_puct=args.c_puct,
+    virtual_loss=args.virtual_loss,
+    temperature_mode="greedy",
+    q_transform=args.q_transform,
   )
   rows = []
   if args.quality:
@@ -311,8 +320,18 @@ def main(argv=None):
       for p in args.parallel:
         rows.append(bench(env, dataclasses.replace(base, parallel_simulations=p), b, args))
     keys = [
-        "env", "batch", "parallel", "expand", "storage", "latency_ms", "search_steps_per_s",
-        "raw_batch", "raw_steps_per_s", "ratio", "tree_bytes_per_env", "compile_s",
+      "env",
+      "batch",
+      "parallel",
+      "expand",
+      "storage",
+      "latency_ms",
+      "search_steps_per_s",
+      "raw_batch",
+      "raw_steps_per_s",
+      "ratio",
+      "tree_bytes_per_env",
+      "compile_s",
     ]
   print(f"device: {jax.devices()[0].device_kind}; S={args.sims} K={args.actions} env={args.env}")
   print(_table(rows, keys))

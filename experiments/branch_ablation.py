@@ -26,8 +26,14 @@ import numpy as np
 from tpo_jax import config as config_lib
 from tpo_jax import envs, rollout, train_step
 
-KEYS = ("train/return", "tpo/policy_std", "ppo/policy_std", "search/chosen_visits",
-        "search/sigma_ts", "train/reward_scale")
+KEYS = (
+  "train/return",
+  "tpo/policy_std",
+  "ppo/policy_std",
+  "search/chosen_visits",
+  "search/sigma_ts",
+  "train/reward_scale",
+)
 
 
 def _program(env_name, seeds, overrides, phases):
@@ -49,8 +55,11 @@ def run(spec: dict, out: str) -> None:
   switch, total = spec["switch"], spec["total"]
 
   def log(branch, it, metrics, ev=None):
-    row = {"branch": branch, "it": it, **{k: np.asarray(metrics[k]).tolist()
-                                          for k in KEYS if k in metrics}}
+    row = {
+      "branch": branch,
+      "it": it,
+      **{k: np.asarray(metrics[k]).tolist() for k in KEYS if k in metrics},
+    }
     if ev is not None:
       row["eval"] = np.asarray(ev).tolist()
     with open(out, "a") as f:
@@ -79,36 +88,51 @@ def run(spec: dict, out: str) -> None:
         log(name, it, metrics)
     ev = evaluate(state)
     log(name, total - 1, metrics, ev)
-    print(f"{name}: {time.time() - start:.0f} s, train/return "
-          f"{np.round(np.asarray(metrics['train/return']), 1)}, eval {np.round(np.asarray(ev), 1)}",
-          flush=True)
+    print(
+      f"{name}: {time.time() - start:.0f} s, train/return "
+      f"{np.round(np.asarray(metrics['train/return']), 1)}, eval {np.round(np.asarray(ev), 1)}",
+      flush=True,
+    )
 
 
 def table(spec: dict, rows: list[dict]) -> str:
   finals = {r["branch"]: r for r in rows if "eval" in r}
   ppo = next((r for b, r in finals.items() if spec["branches"].get(b, {}).get("_ppo")), None)
-  lines = [f"# {spec['name']}: {spec['description']}", "",
-           f"env {spec['env']}, {spec['seeds']} vmapped seeds, shared settings {spec.get('base')}, "
-           f"PPO for {spec['switch']} iterations then each branch to {spec['total']} "
-           f"(T = 2048 steps per iteration).", "",
-           "| branch | overrides | train/return (mean ± sd) | eval/return (mean ± sd) | "
-           "seeds above PPO (train) | final policy std |", "|---|---|---|---|---|---|"]
+  lines = [
+    f"# {spec['name']}: {spec['description']}",
+    "",
+    f"env {spec['env']}, {spec['seeds']} vmapped seeds, shared settings {spec.get('base')}, "
+    f"PPO for {spec['switch']} iterations then each branch to {spec['total']} "
+    f"(T = 2048 steps per iteration).",
+    "",
+    "| branch | overrides | train/return (mean ± sd) | eval/return (mean ± sd) | "
+    "seeds above PPO (train) | final policy std |",
+    "|---|---|---|---|---|---|",
+  ]
   for name, overrides in spec["branches"].items():
     if name not in finals:
       continue
     r = finals[name]
     tr, ev = r["train/return"], r["eval"]
     std = r.get("tpo/policy_std") or r.get("ppo/policy_std") or [float("nan")]
-    above = "—" if r is ppo or ppo is None else \
-        f"{sum(a > b for a, b in zip(tr, ppo['train/return'], strict=True))}/{len(tr)}"
+    above = (
+      "—"
+      if r is ppo or ppo is None
+      else f"{sum(a > b for a, b in zip(tr, ppo['train/return'], strict=True))}/{len(tr)}"
+    )
     sd = lambda x: statistics.stdev(x) if len(x) > 1 else 0.0
-    lines.append(f"| {name} | `{json.dumps(overrides)}` | {statistics.mean(tr):.1f} ± {sd(tr):.1f} "
-                 f"| {statistics.mean(ev):.1f} ± {sd(ev):.1f} | {above} | "
-                 f"{statistics.mean(std):.3f} |")
+    lines.append(
+      f"| {name} | `{json.dumps(overrides)}` | {statistics.mean(tr):.1f} ± {sd(tr):.1f} "
+      f"| {statistics.mean(ev):.1f} ± {sd(ev):.1f} | {above} | "
+      f"{statistics.mean(std):.3f} |"
+    )
   sw = finals.get("switch")
   if sw:
-    lines += ["", f"At the switch: train/return {statistics.mean(sw['train/return']):.1f}, "
-              f"eval/return {statistics.mean(sw['eval']):.1f}."]
+    lines += [
+      "",
+      f"At the switch: train/return {statistics.mean(sw['train/return']):.1f}, "
+      f"eval/return {statistics.mean(sw['eval']):.1f}.",
+    ]
   return "\n".join(lines) + "\n"
 
 

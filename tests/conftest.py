@@ -7,6 +7,7 @@ os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
 
 import jax  # noqa: E402
 
-jax.config.update("jax_compilation_cache_dir",
-                  os.path.join(os.path.dirname(__file__), "..", ".cache", "jax-tests"))
+jax.config.update(
+  "jax_compilation_cache_dir", os.path.join(os.path.dirname(__file__), "..", ".cache", "jax-tests")
+)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)

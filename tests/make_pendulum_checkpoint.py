@@ -14,8 +14,15 @@ from tpo_jax import config as config_lib
 from tpo_jax import train as train_cli
 
 HERE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "pendulum_ppo")
-OVERRIDES = {"num_envs": 64, "unroll_length": 16, "minibatch_size": 128, "num_epochs": 10,
-             "total_steps": 64 * 16 * 90, "num_simulations": 8, "num_actions": 8}
+OVERRIDES = {
+  "num_envs": 64,
+  "unroll_length": 16,
+  "minibatch_size": 128,
+  "num_epochs": 10,
+  "total_steps": 64 * 16 * 90,
+  "num_simulations": 8,
+  "num_actions": 8,
+}
 PPO_ITERATIONS = 60
 
 

@@ -146,11 +146,11 @@ def run(env, policy, value, root_state, actions_by_slot, noise, config):
   mean = weights @ root.actions
   std = np.sqrt(weights @ np.square(root.actions - mean))
   return {
-      "visits": visits,
-      "q": q,
-      "index": index,
-      "mean": mean,
-      "std": std,
-      "root_value": float(weights @ q),
-      "root_visits": root.visits,
+    "visits": visits,
+    "q": q,
+    "index": index,
+    "mean": mean,
+    "std": std,
+    "root_value": float(weights @ q),
+    "root_visits": root.visits,
   }

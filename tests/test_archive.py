@@ -49,11 +49,23 @@ def test_unpack_refuses_a_missing_or_damaged_part_before_writing(tmp_path):
 
 def _gpu_run(tmp_path, call, *flags):
   out = tmp_path / f"out{call}"
-  env = {**os.environ, "NO_WHEELS": "1", "PYTHON": sys.executable, "OUT": str(out),
-         "RUNS": str(tmp_path / f"runs{call}"), "PARTS": str(tmp_path / f"carry{call}"),
-         "JAX_PLATFORMS": "cpu"}
-  proc = subprocess.run(["bash", "benchmarks/gpu_run.sh", "loop", "300", *flags], cwd=ROOT,
-                        env=env, capture_output=True, text=True, timeout=300)
+  env = {
+    **os.environ,
+    "NO_WHEELS": "1",
+    "PYTHON": sys.executable,
+    "OUT": str(out),
+    "RUNS": str(tmp_path / f"runs{call}"),
+    "PARTS": str(tmp_path / f"carry{call}"),
+    "JAX_PLATFORMS": "cpu",
+  }
+  proc = subprocess.run(
+    ["bash", "benchmarks/gpu_run.sh", "loop", "300", *flags],
+    cwd=ROOT,
+    env=env,
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
   assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
   return out
 
@@ -64,8 +76,18 @@ def _rows(path):
 
 
 def test_a_run_continues_across_calls_bit_for_bit(tmp_path):
-  flags = ["--env", "point", "--preset", "smoke", "--mode", "ppo", "--num_evals", "0",
-           "--checkpoint_every", "2"]
+  flags = [
+    "--env",
+    "point",
+    "--preset",
+    "smoke",
+    "--mode",
+    "ppo",
+    "--num_evals",
+    "0",
+    "--checkpoint_every",
+    "2",
+  ]
   # Call 1 trains 6 iterations; its parts are "carried" to call 2, which resumes on a fresh
   # folder and extends the run to 12. The result must equal one uninterrupted 12-iteration run.
   out1 = _gpu_run(tmp_path, 1, *flags, "--total_steps", str(6 * 128))

@@ -16,22 +16,50 @@ from tpo_jax import checkpoint, envs, train, train_step
 from tpo_jax import config as config_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SMALL = ["--env", "point", "--num_envs", "8", "--unroll_length", "8", "--minibatch_size", "32",
-         "--num_epochs", "2", "--num_simulations", "4", "--num_actions", "4", "--num_evals", "0",
-         "--num_eval_envs", "2", "--no-progress"]
+SMALL = [
+  "--env",
+  "point",
+  "--num_envs",
+  "8",
+  "--unroll_length",
+  "8",
+  "--minibatch_size",
+  "32",
+  "--num_epochs",
+  "2",
+  "--num_simulations",
+  "4",
+  "--num_actions",
+  "4",
+  "--num_evals",
+  "0",
+  "--num_eval_envs",
+  "2",
+  "--no-progress",
+]
 
 
 def _cli(tmp_path, *args, **kwargs):
-  env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu",
-         "TPO_JAX_CACHE": os.path.join(ROOT, ".cache", "jax-tests")}
-  return subprocess.run([sys.executable, "-m", "tpo_jax.train", *SMALL, "--run_dir",
-                         str(tmp_path), *args], env=env, capture_output=True, text=True,
-                        cwd=ROOT, **kwargs)
+  env = {
+    **os.environ,
+    "PYTHONPATH": ROOT,
+    "JAX_PLATFORMS": "cpu",
+    "TPO_JAX_CACHE": os.path.join(ROOT, ".cache", "jax-tests"),
+  }
+  return subprocess.run(
+    [sys.executable, "-m", "tpo_jax.train", *SMALL, "--run_dir", str(tmp_path), *args],
+    env=env,
+    capture_output=True,
+    text=True,
+    cwd=ROOT,
+    **kwargs,
+  )
 
 
 def _state_and_config(**overrides):
-  c = config_lib.make("point", overrides={"num_envs": 8, "unroll_length": 8,
-                                          "minibatch_size": 32, **overrides})
+  c = config_lib.make(
+    "point", overrides={"num_envs": 8, "unroll_length": 8, "minibatch_size": 32, **overrides}
+  )
   env = envs.load("point", c.episode_length)
   init_fn, step_fn = train_step.make_train_step(c, env, ("ppo",))
   state = jax.jit(init_fn)(jax.random.PRNGKey(0))
@@ -94,8 +122,9 @@ def test_restore_refuses_missing_corrupt_and_mismatched(tmp_path):
   with pytest.raises(checkpoint.CheckpointError, match="hidden_sizes is"):
     checkpoint.restore(str(tmp_path), state, other)
   with pytest.raises(checkpoint.CheckpointError, match="env is point there, ant here"):
-    checkpoint.check_compatible(checkpoint.read_meta(str(tmp_path))[2],
-                                {**_meta(c, env), "env": "ant"}, "x")
+    checkpoint.check_compatible(
+      checkpoint.read_meta(str(tmp_path))[2], {**_meta(c, env), "env": "ant"}, "x"
+    )
   # Corrupt: truncate every array file of the saved state.
   state_dir = tmp_path / "checkpoints" / "1" / "state"
   for root, _, files in os.walk(state_dir):
@@ -127,9 +156,12 @@ def test_orbax_errors_keep_their_cause_on_one_line(tmp_path, monkeypatch):
     return original(self, step, args=args, **kwargs)
 
   monkeypatch.setattr(checkpoint.ocp.CheckpointManager, "restore", broken)
-  for items, load in (({"meta"}, checkpoint.read_meta), ({"state"}, checkpoint.restore_raw),
-                      ({"state"}, checkpoint.load_policy),
-                      ({"state"}, lambda p: checkpoint.restore(p, state, _meta(c, env)))):
+  for items, load in (
+    ({"meta"}, checkpoint.read_meta),
+    ({"state"}, checkpoint.restore_raw),
+    ({"state"}, checkpoint.load_policy),
+    ({"state"}, lambda p: checkpoint.restore(p, state, _meta(c, env))),
+  ):
     broken_items.clear()
     broken_items.update(items)
     with pytest.raises(checkpoint.CheckpointError) as e:
@@ -155,11 +187,29 @@ def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
   steps = ["--total_steps", str(8 * 8 * 60), "--checkpoint_every", "5", "--mode", "ppo"]
   full = _cli(tmp_path, *steps, "--name", "full")
   assert full.returncode == 0, full.stderr[-2000:]
-  env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu",
-         "TPO_JAX_CACHE": os.path.join(ROOT, ".cache", "jax-tests")}
-  proc = subprocess.Popen([sys.executable, "-m", "tpo_jax.train", *SMALL, "--run_dir",
-                           str(tmp_path), *steps, "--name", "killed"], env=env, cwd=ROOT,
-                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+  env = {
+    **os.environ,
+    "PYTHONPATH": ROOT,
+    "JAX_PLATFORMS": "cpu",
+    "TPO_JAX_CACHE": os.path.join(ROOT, ".cache", "jax-tests"),
+  }
+  proc = subprocess.Popen(
+    [
+      sys.executable,
+      "-m",
+      "tpo_jax.train",
+      *SMALL,
+      "--run_dir",
+      str(tmp_path),
+      *steps,
+      "--name",
+      "killed",
+    ],
+    env=env,
+    cwd=ROOT,
+    stdout=subprocess.DEVNULL,
+    stderr=subprocess.DEVNULL,
+  )
   first = tmp_path / "killed" / "checkpoints" / "5" / "commit_success.txt"
   deadline = time.time() + 120
   while not first.exists() and time.time() < deadline and proc.poll() is None:
@@ -188,12 +238,35 @@ def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
 
 
 def test_sigint_saves_a_checkpoint(tmp_path):
-  env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu",
-         "TPO_JAX_CACHE": os.path.join(ROOT, ".cache", "jax-tests")}
-  proc = subprocess.Popen([sys.executable, "-m", "tpo_jax.train", *SMALL, "--run_dir",
-                           str(tmp_path), "--total_steps", str(8 * 8 * 100_000), "--mode", "ppo",
-                           "--checkpoint_every", "100000", "--name", "int"], env=env, cwd=ROOT,
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+  env = {
+    **os.environ,
+    "PYTHONPATH": ROOT,
+    "JAX_PLATFORMS": "cpu",
+    "TPO_JAX_CACHE": os.path.join(ROOT, ".cache", "jax-tests"),
+  }
+  proc = subprocess.Popen(
+    [
+      sys.executable,
+      "-m",
+      "tpo_jax.train",
+      *SMALL,
+      "--run_dir",
+      str(tmp_path),
+      "--total_steps",
+      str(8 * 8 * 100_000),
+      "--mode",
+      "ppo",
+      "--checkpoint_every",
+      "100000",
+      "--name",
+      "int",
+    ],
+    env=env,
+    cwd=ROOT,
+    stdout=subprocess.PIPE,
+    stderr=subprocess.PIPE,
+    text=True,
+  )
   metrics = tmp_path / "int" / "metrics.jsonl"
   deadline = time.time() + 120
   while (not metrics.exists() or metrics.stat().st_size == 0) and time.time() < deadline:

@@ -25,7 +25,9 @@ def test_env_diff_and_overrides():
   assert c.episode_length == 50 and c.seed == 3 and c.total_steps == 100_000
 
 
-@pytest.mark.parametrize("argv, words", [
+@pytest.mark.parametrize(
+  "argv, words",
+  [
     (["--env", "antt"], "unknown env 'antt'; valid envs: ant"),
     (["--preset", "huge"], "unknown preset 'huge'; valid presets: paper, fast, smoke"),
     (["--switch_ratio", "1.5"], "switch_ratio (rho) must be in [0, 1]"),
@@ -50,7 +52,8 @@ def test_env_diff_and_overrides():
     (["--init_std", "0"], "init_std must be positive"),
     (["--learning_rate", "inf"], "learning_rate must be a finite number"),
     (["--name", "a/../../b"], "--name 'a/../../b': use letters"),
-])
+  ],
+)
 def test_bad_input_is_one_clear_line(argv, words):
   with pytest.raises(config.ConfigError) as e:
     train_cli.parse(argv)
@@ -91,14 +94,24 @@ def test_main_exits_nonzero_with_one_line(capsys):
   assert err.startswith("error: unknown env 'nope'") and "\n" not in err
 
 
-@pytest.mark.parametrize("iterations, ratio, ppo_iterations", [
-    (7, 0.5, 3), (15, 0.1, 1), (1953, 0.5, 976), (1955, 0.5, 977), (10, 0.3, 3), (10, 0.7, 7),
-    (10, 1.0, 10), (10, 0.0, 0),
-])
+@pytest.mark.parametrize(
+  "iterations, ratio, ppo_iterations",
+  [
+    (7, 0.5, 3),
+    (15, 0.1, 1),
+    (1953, 0.5, 976),
+    (1955, 0.5, 977),
+    (10, 0.3, 3),
+    (10, 0.7, 7),
+    (10, 1.0, 10),
+    (10, 0.0, 0),
+  ],
+)
 def test_switch_is_algorithm_1s_floor(iterations, ratio, ppo_iterations):
   """Algorithm 1 plays PPO for the 1-based iterations i <= rho*N: floor(rho*N) of them."""
   c = config.make("point", overrides={"total_steps": iterations * 2048, "switch_ratio": ratio})
   assert c.num_iterations == iterations and c.switch_iteration == ppo_iterations
+
 
 # Fields where a negative value means something (none today). A new numeric field must either be
 # range-checked in config.validate or be listed here.
@@ -122,8 +135,16 @@ def test_every_numeric_field_is_range_checked():
   assert unchecked == []
 
 
-@pytest.mark.parametrize("argv", [["--learning_rate", "-1e-3"], ["--learning_rate=-1e-3"],
-                                  ["--lr", "-1e-3"], ["--lr=-1e-3"], ["--learning_r", "-1e-3"]])
+@pytest.mark.parametrize(
+  "argv",
+  [
+    ["--learning_rate", "-1e-3"],
+    ["--learning_rate=-1e-3"],
+    ["--lr", "-1e-3"],
+    ["--lr=-1e-3"],
+    ["--learning_r", "-1e-3"],
+  ],
+)
 def test_negative_numbers_parse_in_both_forms(argv):
   with pytest.raises(config.ConfigError, match="learning_rate must be positive, got -0.001"):
     train_cli.parse(["--env", "point", *argv])
@@ -141,18 +162,22 @@ def test_help_gives_each_flag_its_meaning_and_shows_presets_envs_and_modes():
   assert "smoke: 8" in helps["num_envs"] and "fast: 2048" in helps["num_envs"]
   assert ">= 0" in helps["c_puct"] and "must divide" in helps["minibatch_size"]
   flat = " ".join(parser.format_help().split())
-  for words in ("smoke a whole run in a minute on CPU", "fast many envs for GPU throughput",
-                "ant, halfcheetah, hopper, humanoid, swimmer, walker2d, mountaincar, pendulum, "
-                "point",
-                "pair PPO for the whole budget", "only these may change: total_steps"):
+  for words in (
+    "smoke a whole run in a minute on CPU",
+    "fast many envs for GPU throughput",
+    "ant, halfcheetah, hopper, humanoid, swimmer, walker2d, mountaincar, pendulum, point",
+    "pair PPO for the whole budget",
+    "only these may change: total_steps",
+  ):
     assert words in flat, words
 
 
 def test_config_file_and_env_flag_must_agree(tmp_path):
   path = tmp_path / "c.json"
   path.write_text(json.dumps({"env": "point", "num_envs": 8}))
-  with pytest.raises(config.ConfigError, match="sets env 'point' and the command line --env "
-                                               "'ant'; give it once"):
+  with pytest.raises(
+    config.ConfigError, match="sets env 'point' and the command line --env 'ant'; give it once"
+  ):
     train_cli.parse(["--config", str(path), "--env", "ant"])
   _, c = train_cli.parse(["--config", str(path)])
   assert (c.env, c.num_envs, c.episode_length) == ("point", 8, 50)  # point's own diff applies

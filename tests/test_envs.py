@@ -59,9 +59,13 @@ _STEPPED_BY_DEFAULT = ("ant", "swimmer")
 
 
 @pytest.mark.mjx
-@pytest.mark.parametrize("name", [
+@pytest.mark.parametrize(
+  "name",
+  [
     name if name in _STEPPED_BY_DEFAULT else pytest.param(name, marks=pytest.mark.slow)
-    for name in envs.MJX_ENVS])
+    for name in envs.MJX_ENVS
+  ],
+)
 def test_mjx_env_resets_and_steps_under_jit(name):
   env = envs.load(name)
   b = 2

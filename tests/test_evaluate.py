@@ -29,10 +29,20 @@ HOPPER_STEPS = 8
 def point_run(tmp_path_factory):
   """A run folder holding a 3-iteration PPO checkpoint of the point env."""
   run_dir = str(tmp_path_factory.mktemp("point-run"))
-  config = config_lib.make("point", overrides={
-      "num_envs": 8, "unroll_length": 8, "minibatch_size": 32, "num_epochs": 1,
-      "total_steps": 8 * 8 * 3, "num_simulations": 4, "num_actions": 4, "num_evals": 0,
-      "num_eval_envs": 2})
+  config = config_lib.make(
+    "point",
+    overrides={
+      "num_envs": 8,
+      "unroll_length": 8,
+      "minibatch_size": 32,
+      "num_epochs": 1,
+      "total_steps": 8 * 8 * 3,
+      "num_simulations": 4,
+      "num_actions": 4,
+      "num_evals": 0,
+      "num_eval_envs": 2,
+    },
+  )
   train.train(config, run_dir, phases=("ppo",), progress=False)
   return run_dir
 
@@ -65,9 +75,13 @@ def test_both_modes_write_the_statistics(point_run, tmp_path, capsys):
   # The policy actor is exactly checkpoint.load_policy's mean, on rollout.evaluate's episodes.
   policy_fn, config = checkpoint.load_policy(point_run)
   env = envs.load("point", config.episode_length)
-  expected = rollout.evaluate(env, lambda k, obs, s: (policy_fn(s.obs), {}),
-                              normalizer.init(env.observation_size),
-                              jax.random.fold_in(jax.random.PRNGKey(0), 0), 3)
+  expected = rollout.evaluate(
+    env,
+    lambda k, obs, s: (policy_fn(s.obs), {}),
+    normalizer.init(env.observation_size),
+    jax.random.fold_in(jax.random.PRNGKey(0), 0),
+    3,
+  )
   assert report["policy"]["return_mean"] == pytest.approx(float(expected["eval/return"]), 1e-5)
   assert report["policy"]["return_std"] == pytest.approx(float(expected["eval/return_std"]), 1e-4)
 
@@ -84,8 +98,10 @@ class _Exploding(envs.PointEnv):
   def step(self, state, action):
     stepped = super().step(state, action)
     broken = stepped.time >= 3
-    return stepped.replace(obs=jax.numpy.where(broken, jax.numpy.nan, stepped.obs),
-                           reward=jax.numpy.where(broken, jax.numpy.nan, 1.0))
+    return stepped.replace(
+      obs=jax.numpy.where(broken, jax.numpy.nan, stepped.obs),
+      reward=jax.numpy.where(broken, jax.numpy.nan, 1.0),
+    )
 
 
 def test_training_and_cli_evaluation_share_one_loop_that_ends_on_broken_physics():
@@ -97,8 +113,11 @@ def test_training_and_cli_evaluation_share_one_loop_that_ends_on_broken_physics(
   total, length, _ = jax.jit(lambda k: evaluate.run_episodes(env, act, k, num_envs=3))(key)
   np.testing.assert_array_equal(total, [2.0, 2.0, 2.0])
   np.testing.assert_array_equal(length, [3.0, 3.0, 3.0])
-  metrics = jax.jit(lambda k: rollout.evaluate(
-      env, lambda k, obs, s: (act(k, s), {}), normalizer.init(env.observation_size), k, 3))(key)
+  metrics = jax.jit(
+    lambda k: rollout.evaluate(
+      env, lambda k, obs, s: (act(k, s), {}), normalizer.init(env.observation_size), k, 3
+    )
+  )(key)
   assert float(metrics["eval/return"]) == 2.0 and float(metrics["eval/episode_length"]) == 3.0
 
 
@@ -106,12 +125,28 @@ def test_search_overrides_and_improves_on_the_policy_mean(point_run, tmp_path, c
   # After 3 PPO iterations the mean barely moves the point (about -16 a 50-step episode); a
   # search of 16 simulations over 8 sampled actions, scored by the real rewards, steers it home.
   path = tmp_path / "results.json"
-  rc, _, _ = _main([point_run, "--episodes", 8, "--batch_size", 4, "--num_simulations", 16,
-                    "--num_actions", 8, "--out", path], capsys)
+  rc, _, _ = _main(
+    [
+      point_run,
+      "--episodes",
+      8,
+      "--batch_size",
+      4,
+      "--num_simulations",
+      16,
+      "--num_actions",
+      8,
+      "--out",
+      path,
+    ],
+    capsys,
+  )
   assert rc == 0
   report = json.loads(path.read_text())
   assert (report["search_config"]["num_simulations"], report["search_config"]["num_actions"]) == (
-      16, 8)
+    16,
+    8,
+  )
   assert len(report["search"]["returns"]) == 8
   assert report["search"]["return_mean"] > report["policy"]["return_mean"] + 2.0, report
 
@@ -135,13 +170,27 @@ def test_missing_or_corrupt_checkpoint_is_one_line_and_exit_2(point_run, tmp_pat
   assert rc == 2 and "invalid choice" in err
 
 
-def test_a_picture_that_cannot_be_made_fails_alone_with_exit_3(point_run, tmp_path, capsys,
-                                                                monkeypatch):
+def test_a_picture_that_cannot_be_made_fails_alone_with_exit_3(
+  point_run, tmp_path, capsys, monkeypatch
+):
   monkeypatch.setenv("MUJOCO_GL", "no-such-backend")  # no offscreen GL can be found
   path = tmp_path / "results.json"
-  rc, _, err = _main([point_run, "--episodes", 2, "--mode", "policy", "--out", path,
-                      "--render", tmp_path / "episode.html", "--video", tmp_path / "episode.gif"],
-                     capsys)
+  rc, _, err = _main(
+    [
+      point_run,
+      "--episodes",
+      2,
+      "--mode",
+      "policy",
+      "--out",
+      path,
+      "--render",
+      tmp_path / "episode.html",
+      "--video",
+      tmp_path / "episode.gif",
+    ],
+    capsys,
+  )
   assert rc == 3
   assert "no offscreen OpenGL context found" in err and "MUJOCO_GL=osmesa" in err
   assert "env point has no MuJoCo model" in err
@@ -194,11 +243,24 @@ def test_html_viewer_references_no_url(hopper):
 
 
 def _chromium(tmp_path, url, *flags):
-  command = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
-             "--no-first-run", "--disable-background-networking", "--disable-component-update",
-             "--disable-sync", f"--user-data-dir={tmp_path / 'chromium-profile'}",
-             "--enable-logging=stderr", "--v=0", "--window-size=640,480",
-             "--virtual-time-budget=5000", *flags, url]
+  command = [
+    CHROMIUM,
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    f"--user-data-dir={tmp_path / 'chromium-profile'}",
+    "--enable-logging=stderr",
+    "--v=0",
+    "--window-size=640,480",
+    "--virtual-time-budget=5000",
+    *flags,
+    url,
+  ]
   return subprocess.run(command, capture_output=True, text=True, timeout=120)
 
 
@@ -208,8 +270,8 @@ def _read_png(path) -> np.ndarray:
   assert blob[:8] == b"\x89PNG\r\n\x1a\n"
   pos, chunks = 8, {}
   while pos < len(blob):
-    (size,), kind = struct.unpack(">I", blob[pos:pos + 4]), blob[pos + 4:pos + 8]
-    chunks.setdefault(kind, []).append(blob[pos + 8:pos + 8 + size])
+    (size,), kind = struct.unpack(">I", blob[pos : pos + 4]), blob[pos + 4 : pos + 8]
+    chunks.setdefault(kind, []).append(blob[pos + 8 : pos + 8 + size])
     pos += 12 + size
   width, height, depth, color, _, _, interlace = struct.unpack(">IIBBBBB", chunks[b"IHDR"][0])
   assert depth == 8 and color in (2, 6) and interlace == 0
@@ -288,9 +350,13 @@ def test_gif_video_of_the_episode(hopper, tmp_path):
   npz, gif = tmp_path / "frames.npz", tmp_path / "hopper.gif"
   np.savez(npz, qpos=frames.qpos, qvel=frames.qvel, pos=frames.pos, rot=frames.rot)
   # A fresh process: MuJoCo picks its GL backend once, at import, and this one imported it.
-  done = subprocess.run([sys.executable, "-c", _VIDEO_SCRIPT, str(npz), str(gif), str(env.dt)],
-                        capture_output=True, text=True, timeout=300,
-                        env={**os.environ, "MUJOCO_GL": backend})
+  done = subprocess.run(
+    [sys.executable, "-c", _VIDEO_SCRIPT, str(npz), str(gif), str(env.dt)],
+    capture_output=True,
+    text=True,
+    timeout=300,
+    env={**os.environ, "MUJOCO_GL": backend},
+  )
   assert done.returncode == 0, done.stderr[-2000:]
   info = json.loads(done.stdout.strip().splitlines()[-1])
   from PIL import Image

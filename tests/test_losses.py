@@ -26,8 +26,9 @@ def test_gae_matches_python_loop():
   terminated = (rng.random((T, B)) < 0.1).astype(np.float32)
   truncated = ((rng.random((T, B)) < 0.1) & (terminated == 0)).astype(np.float32)
   done = np.maximum(terminated, truncated)
-  adv, targets = losses.gae(*map(jnp.asarray, (rewards, values, next_values, terminated, done)),
-                            0.99, 0.95)
+  adv, targets = losses.gae(
+    *map(jnp.asarray, (rewards, values, next_values, terminated, done)), 0.99, 0.95
+  )
   expected = _gae_python(rewards, values, next_values, terminated, done, 0.99, 0.95)
   np.testing.assert_allclose(adv, expected, rtol=1e-5, atol=1e-5)
   np.testing.assert_allclose(targets, expected + values, rtol=1e-5, atol=1e-5)
@@ -55,12 +56,13 @@ def test_explained_variance_by_hand():
   np.testing.assert_allclose(losses.explained_variance(jnp.full(4, 2.5), targets), 0.0, atol=1e-7)
   # Residuals [1, -1, 1, -1]: variance 1, so 1 - 1 / 1.25 = 0.2.
   np.testing.assert_allclose(
-      losses.explained_variance(targets - jnp.array([1.0, -1.0, 1.0, -1.0]), targets), 0.2,
-      rtol=1e-6)
+    losses.explained_variance(targets - jnp.array([1.0, -1.0, 1.0, -1.0]), targets), 0.2, rtol=1e-6
+  )
   # Masked samples do not count: the last one is garbage, the rest are perfect.
   values = jnp.array([1.0, 2.0, 3.0, 100.0])
   np.testing.assert_allclose(
-      losses.explained_variance(values, targets, jnp.array([1.0, 1.0, 1.0, 0.0])), 1.0)
+    losses.explained_variance(values, targets, jnp.array([1.0, 1.0, 1.0, 0.0])), 1.0
+  )
   assert float(losses.explained_variance(jnp.zeros(3), jnp.ones(3))) == 0.0  # constant targets
 
 
@@ -84,11 +86,17 @@ def test_ppo_loss_by_hand():
   # value 1, old value 0, target 0: clipped 0.2 -> max(0.04, 1) = 1; c1 = 0.5 -> total -0.7.
   logp = -0.5 * np.log(2 * np.pi)
   nets = _FixedPolicy(jnp.zeros((1, 1)), jnp.ones((1, 1)), jnp.ones((1,)))
-  batch = losses.PPOBatch(obs=jnp.zeros((1, 3)), action=jnp.zeros((1, 1)),
-                          log_prob=jnp.array([logp - np.log(2.0)]), value=jnp.zeros(1),
-                          advantage=jnp.ones(1), target=jnp.zeros(1))
-  loss, m = losses.ppo_loss(None, nets, batch, clip_eps=0.2, value_coef=0.5,
-                            normalize_advantages=False)
+  batch = losses.PPOBatch(
+    obs=jnp.zeros((1, 3)),
+    action=jnp.zeros((1, 1)),
+    log_prob=jnp.array([logp - np.log(2.0)]),
+    value=jnp.zeros(1),
+    advantage=jnp.ones(1),
+    target=jnp.zeros(1),
+  )
+  loss, m = losses.ppo_loss(
+    None, nets, batch, clip_eps=0.2, value_coef=0.5, normalize_advantages=False
+  )
   assert float(m["ppo/policy_loss"]) == pytest.approx(-1.2, abs=1e-6)
   assert float(m["ppo/value_loss"]) == pytest.approx(1.0, abs=1e-6)
   assert float(loss) == pytest.approx(-0.7, abs=1e-6)
@@ -112,9 +120,14 @@ def test_tpo_loss_by_hand():
 def test_tpo_loss_ignores_empty_replay_slots():
   # Two samples, the second one invalid (weight 0) and huge: the loss is the first one's.
   nets = _FixedPolicy(jnp.zeros((2, 1)), jnp.ones((2, 1)), jnp.zeros((2,)))
-  batch = losses.TPOBatch(obs=jnp.zeros((2, 1)), mu=jnp.array([[1.0], [100.0]]),
-                          sigma=jnp.ones((2, 1)), value=jnp.zeros(2), target=jnp.zeros(2),
-                          weight=jnp.array([1.0, 0.0]))
+  batch = losses.TPOBatch(
+    obs=jnp.zeros((2, 1)),
+    mu=jnp.array([[1.0], [100.0]]),
+    sigma=jnp.ones((2, 1)),
+    value=jnp.zeros(2),
+    target=jnp.zeros(2),
+    weight=jnp.array([1.0, 0.0]),
+  )
   loss, m = losses.tpo_loss(None, nets, batch, 0.2, 0.5, 1.0, False)
   assert float(m["tpo/policy_loss"]) == pytest.approx(1.0)
   assert float(loss) == pytest.approx(1.0)

@@ -30,9 +30,21 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NUM_DEVICES = 4
 # Both phases, episodes that end (and auto-reset) inside the run, P = 2 parallel simulations.
 # 4 iterations of 8 envs x 8 steps: 2 PPO, then 2 TPO.
-SMALL = dict(num_envs=8, unroll_length=8, minibatch_size=32, num_epochs=1, total_steps=8 * 8 * 4,
-             switch_ratio=0.5, num_simulations=4, num_actions=4, parallel_simulations=2,
-             episode_length=8, num_evals=1, num_eval_envs=2, checkpoint_every=1)
+SMALL = dict(
+  num_envs=8,
+  unroll_length=8,
+  minibatch_size=32,
+  num_epochs=1,
+  total_steps=8 * 8 * 4,
+  switch_ratio=0.5,
+  num_simulations=4,
+  num_actions=4,
+  parallel_simulations=2,
+  episode_length=8,
+  num_evals=1,
+  num_eval_envs=2,
+  checkpoint_every=1,
+)
 
 
 def _config(**overrides):
@@ -44,8 +56,10 @@ def _config(**overrides):
 
 
 def test_num_envs_not_divisible_by_the_devices_is_one_clear_line():
-  with pytest.raises(config_lib.ConfigError, match="num_envs 6 must be divisible by the number "
-                                                   "of devices 4.*try num_envs 8"):
+  with pytest.raises(
+    config_lib.ConfigError,
+    match="num_envs 6 must be divisible by the number of devices 4.*try num_envs 8",
+  ):
     parallel.check_divisible(6, 4)
   parallel.check_divisible(8, 4)
   with pytest.raises(config_lib.ConfigError, match="num_envs 6 must be divisible by num_devices 4"):
@@ -75,12 +89,21 @@ def test_env_batch_leaves_are_split_and_the_rest_replicated(num_seeds):
   spec = lambda tree: {tuple(s.spec) for s in jax.tree.leaves(tree)}
   assert spec(shardings.env_state) == {lead + ("data",)}
   assert spec((shardings.episodes.running_return, shardings.episodes.running_length)) == {
-      lead + ("data",)}
+    lead + ("data",)
+  }
   assert spec(shardings.replay.obs) == {lead + (None, None, "data")}
   assert spec(shardings.replay.mu) == {lead + (None, None, "data")}
-  replicated = (shardings.params, shardings.opt_state, shardings.obs_stats, shardings.key,
-                shardings.episodes.recent_returns, shardings.episodes.num_finished,
-                shardings.replay.valid, shardings.replay.cursor, shardings.iteration)
+  replicated = (
+    shardings.params,
+    shardings.opt_state,
+    shardings.obs_stats,
+    shardings.key,
+    shardings.episodes.recent_returns,
+    shardings.episodes.num_finished,
+    shardings.replay.valid,
+    shardings.replay.cursor,
+    shardings.iteration,
+  )
   assert spec(replicated) == {()}
   assert jax.tree.structure(shardings) == jax.tree.structure(abstract)
 
@@ -92,11 +115,21 @@ def test_env_batch_leaves_are_split_and_the_rest_replicated(num_seeds):
 def _run_worker(args: list[str], num_devices: int = NUM_DEVICES, timeout: int = 600):
   """This file run as a script on `num_devices` forced CPU devices; returns the finished process."""
   flags = os.environ.get("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
-  env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu",
-         "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count={num_devices}",
-         "JAX_DEFAULT_MATMUL_PRECISION": "highest"}
-  done = subprocess.run([sys.executable, os.path.abspath(__file__), *args], env=env,
-                        capture_output=True, text=True, cwd=ROOT, timeout=timeout)
+  env = {
+    **os.environ,
+    "PYTHONPATH": ROOT,
+    "JAX_PLATFORMS": "cpu",
+    "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count={num_devices}",
+    "JAX_DEFAULT_MATMUL_PRECISION": "highest",
+  }
+  done = subprocess.run(
+    [sys.executable, os.path.abspath(__file__), *args],
+    env=env,
+    capture_output=True,
+    text=True,
+    cwd=ROOT,
+    timeout=timeout,
+  )
   assert done.returncode == 0, done.stderr[-3000:]
   return done
 
@@ -116,7 +149,8 @@ def _worker(out_dir: str) -> dict:
     c = _config(num_devices=num_devices)
     init_fn, step_fn = train_step.make_train_step(c, env)
     init_fn, _, shardings = parallel.jit_train_step(
-        init_fn, step_fn, key, parallel.make_mesh(num_devices))
+      init_fn, step_fn, key, parallel.make_mesh(num_devices)
+    )
     state, _ = checkpoint.restore(path, init_fn(key), train._expected_meta(c, env))
     return state, shardings
 
@@ -128,8 +162,12 @@ def _worker(out_dir: str) -> dict:
   # A run restored from the 4-device run's checkpoint 3 onto 2 devices plays the last iteration.
   resumed_dir = os.path.join(out_dir, "resumed2")
   os.makedirs(resumed_dir)
-  train.train(_config(num_devices=2), resumed_dir, progress=False,
-              restore=os.path.join(out_dir, f"devices{NUM_DEVICES}", "checkpoints", "3"))
+  train.train(
+    _config(num_devices=2),
+    resumed_dir,
+    progress=False,
+    restore=os.path.join(out_dir, f"devices{NUM_DEVICES}", "checkpoints", "3"),
+  )
 
   four, _ = restore_onto(os.path.join(out_dir, f"devices{NUM_DEVICES}"), 1)
   one, _ = restore_onto(os.path.join(out_dir, "devices1"), 1)
@@ -153,19 +191,21 @@ def _worker(out_dir: str) -> dict:
         return -1.0
     return score
 
-  layout = [(str(s.sharding.spec), len(s.sharding.device_set), str(w.spec))
-            for s, w in zip(jax.tree.leaves(four_on_two), jax.tree.leaves(shardings_two),
-                            strict=True)]
+  layout = [
+    (str(s.sharding.spec), len(s.sharding.device_set), str(w.spec))
+    for s, w in zip(jax.tree.leaves(four_on_two), jax.tree.leaves(shardings_two), strict=True)
+  ]
   return {
-      "params_4_vs_1": worst(four.params, one.params),
-      "state_4_vs_1": worst(four, one),
-      "eval_4_vs_1": [finals[NUM_DEVICES]["eval/return"], finals[1]["eval/return"]],
-      "resumed_on_2_vs_4": worst(resumed, four),
-      "reshard_2_vs_1_exact": all(np.array_equal(jax.device_get(a), jax.device_get(b))
-                                  for a, b in zip(jax.tree.leaves(four_on_two),
-                                                  jax.tree.leaves(four), strict=True)),
-      "layout_on_2": sorted(set(layout)),
-      "iterations": int(four.iteration),
+    "params_4_vs_1": worst(four.params, one.params),
+    "state_4_vs_1": worst(four, one),
+    "eval_4_vs_1": [finals[NUM_DEVICES]["eval/return"], finals[1]["eval/return"]],
+    "resumed_on_2_vs_4": worst(resumed, four),
+    "reshard_2_vs_1_exact": all(
+      np.array_equal(jax.device_get(a), jax.device_get(b))
+      for a, b in zip(jax.tree.leaves(four_on_two), jax.tree.leaves(four), strict=True)
+    ),
+    "layout_on_2": sorted(set(layout)),
+    "iterations": int(four.iteration),
   }
 
 
@@ -192,8 +232,7 @@ def test_checkpoint_restores_across_device_counts(four_devices):
   assert r["reshard_2_vs_1_exact"], r
   # Restored onto 2 devices, every leaf has the sharding the 2-device program asks for.
   assert all(spec == want and count == 2 for spec, count, want in r["layout_on_2"]), r
-  assert {spec for spec, _, _ in r["layout_on_2"]} == {
-      "P()", "P('data',)", "P(None, None, 'data')"}
+  assert {spec for spec, _, _ in r["layout_on_2"]} == {"P()", "P('data',)", "P(None, None, 'data')"}
   # Saved by 4 devices at iteration 3, continued on 2: the same final state as the 4-device run.
   assert 0.0 <= r["resumed_on_2_vs_4"] <= 1.0, r
 
@@ -214,15 +253,18 @@ def test_a_four_device_checkpoint_loads_without_a_target_on_one_device(four_devi
 # What XLA makes of the 4-device program: the collectives of its compiled HLO, by program part.
 
 SEARCH_SCOPE, SGD_SCOPE = "test_scope_search", "test_scope_sgd"
-_COLLECTIVE = re.compile(r" = (.+?) (all-reduce|all-gather|all-to-all|collective-permute|"
-                         r"reduce-scatter)(?:-start)?\(")
+_COLLECTIVE = re.compile(
+  r" = (.+?) (all-reduce|all-gather|all-to-all|collective-permute|"
+  r"reduce-scatter)(?:-start)?\("
+)
 _ARRAY = re.compile(r"\b([a-z]+\d*)\[([\d,]*)\]")
 
 
 def _arrays(text: str) -> list[tuple[str, tuple[int, ...]]]:
   """The (dtype, shape) of every array in an HLO shape, tuple shapes included."""
-  return [(dtype, tuple(int(d) for d in dims.split(",") if d))
-          for dtype, dims in _ARRAY.findall(text)]
+  return [
+    (dtype, tuple(int(d) for d in dims.split(",") if d)) for dtype, dims in _ARRAY.findall(text)
+  ]
 
 
 def _op_name(line: str) -> str:
@@ -236,8 +278,9 @@ def _collectives(hlo: str) -> list[dict]:
   for line in hlo.splitlines():
     match = _COLLECTIVE.search(line)
     if match:
-      found.append({"kind": match.group(2), "arrays": _arrays(match.group(1)),
-                    "op_name": _op_name(line)})
+      found.append(
+        {"kind": match.group(2), "arrays": _arrays(match.group(1)), "op_name": _op_name(line)}
+      )
   return found
 
 
@@ -276,26 +319,36 @@ def _collectives_worker() -> dict:
   # Shapes in the search scope: the trees' [envs, nodes, K] arrays, per device.
   search_config = c.search
   tree_dims = (search_config.num_nodes, search_config.num_actions)
-  search_shapes = {shape[:3] for line in hlo.splitlines() if SEARCH_SCOPE in _op_name(line)
-                   for _, shape in _arrays(line.split(" = ", 1)[-1].split("(", 1)[0])
-                   if shape[1:3] == tree_dims}
+  search_shapes = {
+    shape[:3]
+    for line in hlo.splitlines()
+    if SEARCH_SCOPE in _op_name(line)
+    for _, shape in _arrays(line.split(" = ", 1)[-1].split("(", 1)[0])
+    if shape[1:3] == tree_dims
+  }
 
   # The state on the mesh, after one TPO iteration: every env-batch leaf's shards are b envs.
   state, _ = step_fn(init_fn(key), jnp.asarray(True))
   batch = (state.env_state, state.episodes.running_return, state.episodes.running_length)
-  env_shards = {(leaf.shape[0], shard.data.shape[0]) for leaf in jax.tree.leaves(batch)
-                for shard in leaf.addressable_shards}
-  replay_shards = {(leaf.shape[2], shard.data.shape[2])
-                   for leaf in jax.tree.leaves(state.replay) if leaf.ndim > 2
-                   for shard in leaf.addressable_shards}
+  env_shards = {
+    (leaf.shape[0], shard.data.shape[0])
+    for leaf in jax.tree.leaves(batch)
+    for shard in leaf.addressable_shards
+  }
+  replay_shards = {
+    (leaf.shape[2], shard.data.shape[2])
+    for leaf in jax.tree.leaves(state.replay)
+    if leaf.ndim > 2
+    for shard in leaf.addressable_shards
+  }
   return {
-      "collectives": _collectives(hlo),
-      "param_shapes": [list(x.shape) for x in jax.tree.leaves(abstract.params)],
-      "search_tree_shapes": sorted(search_shapes),
-      "env_shards": sorted(env_shards),
-      "replay_shards": sorted(replay_shards),
-      "num_envs": c.num_envs,
-      "samples": c.num_envs * c.unroll_length,
+    "collectives": _collectives(hlo),
+    "param_shapes": [list(x.shape) for x in jax.tree.leaves(abstract.params)],
+    "search_tree_shapes": sorted(search_shapes),
+    "env_shards": sorted(env_shards),
+    "replay_shards": sorted(replay_shards),
+    "num_envs": c.num_envs,
+    "samples": c.num_envs * c.unroll_length,
   }
 
 
@@ -314,8 +367,11 @@ def test_the_search_moves_nothing_between_devices(compiled_four_devices):
   """Each device searches its own envs' trees: the only collectives left in the search are the
   one-bit all-reduces that end its vmapped while_loops together (every tree's loop is done)."""
   search = [c for c in compiled_four_devices["collectives"] if _part(c) == "search"]
-  moving = [c for c in search if c["kind"] != "all-reduce"
-            or any(dtype != "pred" or shape for dtype, shape in c["arrays"])]
+  moving = [
+    c
+    for c in search
+    if c["kind"] != "all-reduce" or any(dtype != "pred" or shape for dtype, shape in c["arrays"])
+  ]
   assert not moving, moving[:5]
   assert search  # the scope did catch the search (its loop flags)
 
@@ -337,7 +393,8 @@ def test_the_sgd_all_reduces_gradients_once_per_minibatch(compiled_four_devices)
     carried = sorted(dims(shape) for _, shape in c["arrays"] if dims(shape) in params)
     assert carried == params, (carried, params)
   assert {c["op_name"].split(SGD_SCOPE)[0] for c in grads} == {
-      c["op_name"].split(SGD_SCOPE)[0] for c in sgd}  # one per branch
+    c["op_name"].split(SGD_SCOPE)[0] for c in sgd
+  }  # one per branch
 
 
 def test_no_collective_gathers_the_rollout(compiled_four_devices):
@@ -345,8 +402,9 @@ def test_no_collective_gathers_the_rollout(compiled_four_devices):
   gathered is a few [B] vectors per env step (the ring of the last 100 episodes)."""
   r = compiled_four_devices
   gathered = [c for c in r["collectives"] if c["kind"] != "all-reduce"]
-  big = [c for c in gathered
-         if any(int(np.prod(shape)) >= r["samples"] for _, shape in c["arrays"])]
+  big = [
+    c for c in gathered if any(int(np.prod(shape)) >= r["samples"] for _, shape in c["arrays"])
+  ]
   assert not big, big[:5]
 
 
@@ -364,9 +422,30 @@ def test_each_device_searches_and_plays_its_own_envs(compiled_four_devices):
 # over 127.0.0.1, 2 CPU devices each, sharing one run directory.
 
 TWO_PROCESS_FLAGS = [
-    "--env", "point", "--mode", "ppo", "--name", "shared", "--no-progress", "--num_envs", "8",
-    "--unroll_length", "8", "--minibatch_size", "32", "--num_epochs", "1", "--episode_length", "8",
-    "--num_evals", "1", "--num_eval_envs", "2", "--checkpoint_every", "1"]
+  "--env",
+  "point",
+  "--mode",
+  "ppo",
+  "--name",
+  "shared",
+  "--no-progress",
+  "--num_envs",
+  "8",
+  "--unroll_length",
+  "8",
+  "--minibatch_size",
+  "32",
+  "--num_epochs",
+  "1",
+  "--episode_length",
+  "8",
+  "--num_evals",
+  "1",
+  "--num_eval_envs",
+  "2",
+  "--checkpoint_every",
+  "1",
+]
 
 
 def _free_port() -> int:
@@ -382,17 +461,30 @@ def _two_processes(run_dir, log_dir, flags, timeout) -> list[tuple[int, str, str
   """
   port, procs, logs = _free_port(), [], []
   for rank in (0, 1):
-    env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu",
-           "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false "
-                        "--xla_force_host_platform_device_count=2",
-           "JAX_COORDINATOR_ADDRESS": f"127.0.0.1:{port}", "JAX_NUM_PROCESSES": "2",
-           "JAX_PROCESS_ID": str(rank), "TPO_JAX_CACHE": os.path.join(ROOT, ".cache", "jax-tests")}
-    out, err = (open(os.path.join(log_dir, f"{len(os.listdir(log_dir))}-{rank}.{s}"), "w+")
-                for s in ("out", "err"))
+    env = {
+      **os.environ,
+      "PYTHONPATH": ROOT,
+      "JAX_PLATFORMS": "cpu",
+      "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false --xla_force_host_platform_device_count=2",
+      "JAX_COORDINATOR_ADDRESS": f"127.0.0.1:{port}",
+      "JAX_NUM_PROCESSES": "2",
+      "JAX_PROCESS_ID": str(rank),
+      "TPO_JAX_CACHE": os.path.join(ROOT, ".cache", "jax-tests"),
+    }
+    out, err = (
+      open(os.path.join(log_dir, f"{len(os.listdir(log_dir))}-{rank}.{s}"), "w+")
+      for s in ("out", "err")
+    )
     logs.append((out, err))
-    procs.append(subprocess.Popen(
+    procs.append(
+      subprocess.Popen(
         [sys.executable, "-m", "tpo_jax.train", *flags, "--run_dir", str(run_dir)],
-        env=env, stdout=out, stderr=err, cwd=ROOT))
+        env=env,
+        stdout=out,
+        stderr=err,
+        cwd=ROOT,
+      )
+    )
   deadline = time.monotonic() + timeout
   try:
     for proc in procs:

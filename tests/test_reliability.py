@@ -32,8 +32,7 @@ def test_nonfinite_env_is_reset_alone_and_counted():
     return push, {}
 
   out_state, episodes, tr, metrics = jax.jit(
-      lambda s, e, k: rollout.rollout(env, act, lambda o: jnp.zeros(o.shape[:-1]), stats, s, e,
-                                      k, 20)
+    lambda s, e, k: rollout.rollout(env, act, lambda o: jnp.zeros(o.shape[:-1]), stats, s, e, k, 20)
   )(state, rollout.init_episode_stats(num_envs), jax.random.PRNGKey(1))
   assert int(metrics["rollout/nonfinite_resets"]) >= 1
   assert np.all(np.isfinite(tr.reward)) and np.all(np.isfinite(tr.obs))
@@ -52,17 +51,28 @@ def test_search_stats_stay_finite_on_exploding_physics():
   root = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(1), 3))
   root = root.replace(core=root.core.at[0].set(1.4), obs=root.obs.at[0].set(1.4))  # near the edge
   fn = search.make_search_fn(env, nets, search.SearchConfig(num_simulations=8, num_actions=4))
-  out = jax.jit(fn)(params, normalizer.update(normalizer.init(2), root.obs), root,
-                    jax.random.PRNGKey(2))
+  out = jax.jit(fn)(
+    params, normalizer.update(normalizer.init(2), root.obs), root, jax.random.PRNGKey(2)
+  )
   for name in ("action", "mean", "std", "root_value", "children_q"):
     assert np.all(np.isfinite(getattr(out, name))), name
 
 
 def _small(tmp_path, **kw):
-  return config_lib.make("point", overrides={
-      "num_envs": 8, "unroll_length": 8, "minibatch_size": 32, "num_epochs": 1,
-      "total_steps": 8 * 8 * 6, "num_evals": 0, "checkpoint_every": 1,
-      "run_dir": str(tmp_path), **kw})
+  return config_lib.make(
+    "point",
+    overrides={
+      "num_envs": 8,
+      "unroll_length": 8,
+      "minibatch_size": 32,
+      "num_epochs": 1,
+      "total_steps": 8 * 8 * 6,
+      "num_evals": 0,
+      "checkpoint_every": 1,
+      "run_dir": str(tmp_path),
+      **kw,
+    },
+  )
 
 
 def test_nonfinite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):

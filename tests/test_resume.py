@@ -16,9 +16,27 @@ from tpo_jax import checkpoint, cli, evaluate, logger, train
 from tpo_jax import config as config_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SMALL = ["--env", "point", "--preset", "smoke", "--num_envs", "8", "--unroll_length", "8",
-         "--minibatch_size", "32", "--num_epochs", "1", "--num_evals", "1", "--num_eval_envs", "2",
-         "--checkpoint_every", "1", "--no-progress"]
+SMALL = [
+  "--env",
+  "point",
+  "--preset",
+  "smoke",
+  "--num_envs",
+  "8",
+  "--unroll_length",
+  "8",
+  "--minibatch_size",
+  "32",
+  "--num_epochs",
+  "1",
+  "--num_evals",
+  "1",
+  "--num_eval_envs",
+  "2",
+  "--checkpoint_every",
+  "1",
+  "--no-progress",
+]
 IT = 8 * 8  # env steps per iteration
 
 
@@ -32,8 +50,12 @@ def _main(capsys, *argv):
 def finished(tmp_path_factory):
   """A finished 3-iteration ppo run under <root>/r (checkpoints 1, 2, 3)."""
   root = tmp_path_factory.mktemp("runs")
-  assert train.main([*SMALL, "--mode", "ppo", "--total_steps", str(3 * IT), "--run_dir",
-                     str(root), "--name", "r"]) == 0
+  assert (
+    train.main(
+      [*SMALL, "--mode", "ppo", "--total_steps", str(3 * IT), "--run_dir", str(root), "--name", "r"]
+    )
+    == 0
+  )
   return root
 
 
@@ -54,13 +76,26 @@ def _rows(run_dir):
 def test_resume_takes_the_runs_own_config_and_may_extend_it(run, capsys):
   root, run_dir = run
   # No env, preset or mode on the command line: all of it comes from runs/r/config.json.
-  rc, out, err = _main(capsys, "--resume", "--name", "r", "--run_dir", str(root),
-                       "--total_steps", str(5 * IT), "--no-progress")
+  rc, out, err = _main(
+    capsys,
+    "--resume",
+    "--name",
+    "r",
+    "--run_dir",
+    str(root),
+    "--total_steps",
+    str(5 * IT),
+    "--no-progress",
+  )
   assert rc == 0, err
   assert "resume: total_steps 192 -> 320" in out
   saved = json.load(open(run_dir / "config.json"))
   assert (saved["env"], saved["preset"], saved["mode"], saved["total_steps"]) == (
-      "point", "smoke", "ppo", 5 * IT)
+    "point",
+    "smoke",
+    "ppo",
+    5 * IT,
+  )
   assert saved["resumes"][0]["changed"] == {"total_steps": [3 * IT, 5 * IT]}
   assert checkpoint.latest_complete(str(run_dir / "checkpoints")) == 5
   assert [r["train/iteration"] for r in _rows(run_dir)] == [1, 2, 3, 4, 5]
@@ -69,12 +104,15 @@ def test_resume_takes_the_runs_own_config_and_may_extend_it(run, capsys):
   assert "make tensorboard RUN=" in out
 
 
-@pytest.mark.parametrize("flags, words", [
+@pytest.mark.parametrize(
+  "flags, words",
+  [
     (["--learning_rate", "0.1"], "learning_rate (0.0003 there, 0.1 here)"),
     (["--env", "point", "--preset", "paper"], "preset ('smoke' there, 'paper' here)"),
     (["--mode", "tpo"], "mode (ppo there, tpo here)"),
     (["--seed", "3", "--c_puct", "1"], "c_puct (3.0 there, 1.0 here), seed (0 there, 3 here)"),
-])
+  ],
+)
 def test_resume_refuses_flags_that_change_the_run(run, capsys, flags, words):
   root, run_dir = run
   before = (run_dir / "config.json").read_text()
@@ -86,8 +124,18 @@ def test_resume_refuses_flags_that_change_the_run(run, capsys, flags, words):
 
 def test_the_printed_resume_command_resumes_exactly(run, capsys):
   root, run_dir = run
-  rc, _, err = _main(capsys, *SMALL, "--mode", "ppo", "--total_steps", str(3 * IT),
-                     "--run_dir", str(root), "--name", "r")
+  rc, _, err = _main(
+    capsys,
+    *SMALL,
+    "--mode",
+    "ppo",
+    "--total_steps",
+    str(3 * IT),
+    "--run_dir",
+    str(root),
+    "--name",
+    "r",
+  )
   assert rc == 2 and "already exists" in err
   command = f"python -m tpo_jax.train --resume --name r --run_dir {root}"
   assert command in err and "--env" not in err  # nothing but the name and where it is
@@ -103,8 +151,9 @@ def test_the_printed_resume_command_resumes_exactly(run, capsys):
 
 def test_a_bad_search_setting_is_refused_in_every_mode_before_a_folder_exists(tmp_path, capsys):
   for mode in ("ppo", "tpo", "pair"):
-    rc, _, err = _main(capsys, *SMALL, "--mode", mode, "--c_puct", "-1", "--run_dir",
-                       str(tmp_path), "--name", "x")
+    rc, _, err = _main(
+      capsys, *SMALL, "--mode", mode, "--c_puct", "-1", "--run_dir", str(tmp_path), "--name", "x"
+    )
     assert rc == 2 and err == "error: c_puct must be >= 0, got -1.0\n"
   assert os.listdir(tmp_path) == []
 
@@ -113,12 +162,35 @@ def test_a_bad_search_setting_is_refused_in_every_mode_before_a_folder_exists(tm
 
 
 def test_ctrl_c_on_a_checkpoint_iteration_saves_once_and_exits_130(tmp_path):
-  env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu",
-         "TPO_JAX_CACHE": os.path.join(ROOT, ".cache", "jax-tests")}
-  proc = subprocess.Popen([sys.executable, "-m", "tpo_jax.train", *SMALL, "--num_evals", "0",
-                           "--mode", "ppo", "--total_steps", str(100_000 * IT), "--run_dir",
-                           str(tmp_path), "--name", "int"], env=env, cwd=ROOT,
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+  env = {
+    **os.environ,
+    "PYTHONPATH": ROOT,
+    "JAX_PLATFORMS": "cpu",
+    "TPO_JAX_CACHE": os.path.join(ROOT, ".cache", "jax-tests"),
+  }
+  proc = subprocess.Popen(
+    [
+      sys.executable,
+      "-m",
+      "tpo_jax.train",
+      *SMALL,
+      "--num_evals",
+      "0",
+      "--mode",
+      "ppo",
+      "--total_steps",
+      str(100_000 * IT),
+      "--run_dir",
+      str(tmp_path),
+      "--name",
+      "int",
+    ],
+    env=env,
+    cwd=ROOT,
+    stdout=subprocess.PIPE,
+    stderr=subprocess.PIPE,
+    text=True,
+  )
   metrics = tmp_path / "int" / "metrics.jsonl"
   deadline = time.time() + 120
   while (not metrics.exists() or metrics.stat().st_size == 0) and time.time() < deadline:
@@ -135,8 +207,12 @@ def test_ctrl_c_on_a_checkpoint_iteration_saves_once_and_exits_130(tmp_path):
 
 
 def _truncate_an_array_file(step_dir):
-  data = [os.path.join(r, f) for r, _, fs in os.walk(os.path.join(step_dir, "state"))
-          for f in fs if os.sep + "d" + os.sep in os.path.join(r, f)]
+  data = [
+    os.path.join(r, f)
+    for r, _, fs in os.walk(os.path.join(step_dir, "state"))
+    for f in fs
+    if os.sep + "d" + os.sep in os.path.join(r, f)
+  ]
   path = max(data, key=os.path.getsize)
   with open(path, "r+b") as f:
     f.truncate(os.path.getsize(path) // 2)
@@ -155,8 +231,7 @@ def test_damage_is_reported_in_one_line_without_reading_the_arrays(run):
 def test_resume_falls_back_to_the_newest_intact_checkpoint(run, capsys):
   root, run_dir = run
   _truncate_an_array_file(run_dir / "checkpoints" / "3")
-  rc, out, err = _main(capsys, "--resume", "--name", "r", "--run_dir", str(root),
-                       "--no-progress")
+  rc, out, err = _main(capsys, "--resume", "--name", "r", "--run_dir", str(root), "--no-progress")
   assert rc == 0, err
   assert "is corrupt" in out and "falling back to checkpoint 2" in out
   assert "Event loop is closed" not in err
@@ -168,8 +243,18 @@ def test_resume_falls_back_to_the_newest_intact_checkpoint(run, capsys):
 def test_restore_from_a_damaged_checkpoint_is_refused_before_anything(run, tmp_path, capsys):
   _, run_dir = run
   _truncate_an_array_file(run_dir / "checkpoints" / "3")
-  rc, _, err = _main(capsys, *SMALL, "--mode", "tpo", "--restore", str(run_dir), "--run_dir",
-                     str(tmp_path / "new"), "--name", "x")
+  rc, _, err = _main(
+    capsys,
+    *SMALL,
+    "--mode",
+    "tpo",
+    "--restore",
+    str(run_dir),
+    "--run_dir",
+    str(tmp_path / "new"),
+    "--name",
+    "x",
+  )
   assert rc == 2 and "is corrupt" in err and err.count("\n") == 1
   assert not os.path.exists(tmp_path / "new")
 
@@ -181,8 +266,18 @@ def test_a_run_that_died_before_its_first_checkpoint_resumes_from_the_beginning(
   root, run_dir = run
   shutil.rmtree(run_dir / "checkpoints")  # what a crash during the first iterations leaves
   os.remove(run_dir / "final_metrics.json")
-  rc, _, err = _main(capsys, *SMALL, "--mode", "ppo", "--total_steps", str(3 * IT),
-                     "--run_dir", str(root), "--name", "r")
+  rc, _, err = _main(
+    capsys,
+    *SMALL,
+    "--mode",
+    "ppo",
+    "--total_steps",
+    str(3 * IT),
+    "--run_dir",
+    str(root),
+    "--name",
+    "r",
+  )
   assert rc == 2 and "--resume --name r" in err
   rc, out, err = _main(capsys, "--resume", "--name", "r", "--run_dir", str(root), "--no-progress")
   assert rc == 0, err
@@ -190,8 +285,14 @@ def test_a_run_that_died_before_its_first_checkpoint_resumes_from_the_beginning(
   assert [r["train/iteration"] for r in _rows(run_dir)] == [1, 2, 3]
 
 
-@pytest.mark.parametrize("flags", [["--num_devices", "8"], ["--restore", "/nowhere"],
-                                   ["--temperature_mode", "softmax", "--temperature", "0"]])
+@pytest.mark.parametrize(
+  "flags",
+  [
+    ["--num_devices", "8"],
+    ["--restore", "/nowhere"],
+    ["--temperature_mode", "softmax", "--temperature", "0"],
+  ],
+)
 def test_a_refused_run_leaves_no_folder(tmp_path, capsys, flags):
   rc, _, _ = _main(capsys, *SMALL, "--mode", "tpo", *flags, "--run_dir", str(tmp_path))
   assert rc == 2 and os.listdir(tmp_path) == []
@@ -203,11 +304,22 @@ def test_nonfinite_stop_says_what_is_really_kept(tmp_path, monkeypatch):
   from tpo_jax import losses
 
   real = losses.ppo_loss
-  monkeypatch.setattr(losses, "ppo_loss", lambda *a, **k: (real(*a, **k)[0] * jnp.nan,
-                                                           real(*a, **k)[1]))
-  c = config_lib.make("point", "smoke", {"num_envs": 8, "unroll_length": 8, "num_evals": 0,
-                                         "minibatch_size": 32, "checkpoint_every": 100,
-                                         "total_steps": 2 * IT, "run_dir": str(tmp_path)})
+  monkeypatch.setattr(
+    losses, "ppo_loss", lambda *a, **k: (real(*a, **k)[0] * jnp.nan, real(*a, **k)[1])
+  )
+  c = config_lib.make(
+    "point",
+    "smoke",
+    {
+      "num_envs": 8,
+      "unroll_length": 8,
+      "num_evals": 0,
+      "minibatch_size": 32,
+      "checkpoint_every": 100,
+      "total_steps": 2 * IT,
+      "run_dir": str(tmp_path),
+    },
+  )
   os.makedirs(tmp_path / "r")
   with pytest.raises(train.NonFiniteError, match="no checkpoint was saved before it"):
     train.train(c, str(tmp_path / "r"), ("ppo",), progress=False)
@@ -228,8 +340,7 @@ def test_an_unwritable_run_dir_is_one_line(tmp_path, capsys):
   blocker = tmp_path / "file"
   blocker.write_text("not a folder")
   rc, _, err = _main(capsys, *SMALL, "--run_dir", str(blocker), "--name", "x")
-  assert rc == 2 and err.startswith("error: cannot write to run directory") and err.count(
-      "\n") == 1
+  assert rc == 2 and err.startswith("error: cannot write to run directory") and err.count("\n") == 1
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
@@ -254,9 +365,18 @@ def test_a_full_disk_during_a_save_keeps_the_previous_step(tmp_path, monkeypatch
     return real(self, step, *args, **kwargs)
 
   monkeypatch.setattr(ocp.CheckpointManager, "save", save)
-  c = config_lib.make("point", "smoke", {"num_envs": 8, "unroll_length": 8, "num_evals": 0,
-                                         "minibatch_size": 32, "checkpoint_every": 1,
-                                         "run_dir": str(tmp_path)})
+  c = config_lib.make(
+    "point",
+    "smoke",
+    {
+      "num_envs": 8,
+      "unroll_length": 8,
+      "num_evals": 0,
+      "minibatch_size": 32,
+      "checkpoint_every": 1,
+      "run_dir": str(tmp_path),
+    },
+  )
   os.makedirs(tmp_path / "r")
   with pytest.raises(checkpoint.CheckpointError) as e:
     train.train(c, str(tmp_path / "r"), ("ppo",), progress=False)
@@ -284,13 +404,25 @@ def test_evaluate_keeps_earlier_results(run, capsys):
   for _ in range(2):
     assert evaluate.main([str(run_dir), "--mode", "policy", "--episodes", "2"]) == 0
   assert sorted(n for n in os.listdir(run_dir) if n.startswith("eval-")) == [
-      "eval-3-2.json", "eval-3.json"]
+    "eval-3-2.json",
+    "eval-3.json",
+  ]
 
 
 def test_the_progress_bar_shows_sps_once_known(tmp_path, capsys):
-  c = config_lib.make("point", "smoke", {"num_envs": 8, "unroll_length": 8, "num_evals": 0,
-                                         "minibatch_size": 32, "total_steps": 2 * IT,
-                                         "checkpoint_every": 100, "run_dir": str(tmp_path)})
+  c = config_lib.make(
+    "point",
+    "smoke",
+    {
+      "num_envs": 8,
+      "unroll_length": 8,
+      "num_evals": 0,
+      "minibatch_size": 32,
+      "total_steps": 2 * IT,
+      "checkpoint_every": 100,
+      "run_dir": str(tmp_path),
+    },
+  )
   os.makedirs(tmp_path / "r")
   train.train(c, str(tmp_path / "r"), ("ppo",), progress=True)
   out = capsys.readouterr().out
@@ -298,16 +430,22 @@ def test_the_progress_bar_shows_sps_once_known(tmp_path, capsys):
 
 
 def test_only_known_harmless_import_noise_is_dropped():
-  text = ("Failed to import warp: No module named 'warp'\n"
-          "Failed to import mujoco_warp: No module named 'warp'\n"
-          "Failed to import warp: CUDA driver too old\n"
-          "something else\n")
-  assert cli.drop_harmless_lines(text) == ("Failed to import warp: CUDA driver too old\n"
-                                           "something else\n")
+  text = (
+    "Failed to import warp: No module named 'warp'\n"
+    "Failed to import mujoco_warp: No module named 'warp'\n"
+    "Failed to import warp: CUDA driver too old\n"
+    "something else\n"
+  )
+  assert cli.drop_harmless_lines(text) == (
+    "Failed to import warp: CUDA driver too old\nsomething else\n"
+  )
   with warnings.catch_warnings(record=True) as seen:
     warnings.simplefilter("always")
     cli.silence_import_noise()
-    warnings.warn("Brax System, piplines and environments are not actively being maintained. "
-                  "Please see MJX", UserWarning, stacklevel=1)
+    warnings.warn(
+      "Brax System, piplines and environments are not actively being maintained. Please see MJX",
+      UserWarning,
+      stacklevel=1,
+    )
     warnings.warn("a real warning", UserWarning, stacklevel=1)
   assert [str(w.message) for w in seen] == ["a real warning"]

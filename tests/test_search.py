@@ -112,7 +112,7 @@ def check_invariants(tree: Tree, num_simulations: int) -> None:
         assert not tree.children_done[b, j, k]
         assert children[j, k] == visits[child]
         np.testing.assert_allclose(
-            tree.children_value_sums[b, j, k], tree.node_value_sums[b, child], rtol=1e-5, atol=1e-5
+          tree.children_value_sums[b, j, k], tree.node_value_sums[b, child], rtol=1e-5, atol=1e-5
         )
       if j != Tree.ROOT_INDEX:
         assert tree.children_index[b, tree.parents[b, j], tree.action_from_parent[b, j]] == j
@@ -125,16 +125,26 @@ def check_invariants(tree: Tree, num_simulations: int) -> None:
 # 1. Agreement with the NumPy reference (and the invariants of the same trees).
 
 REFERENCE_CONFIGS = {
-    "all-edges-density-noise": SearchConfig(num_simulations=16, num_actions=8, temperature=0),
-    # Also the S = 16 point of the concentration test.
-    "all-nodes-uniform": SearchConfig(
-        num_simulations=16, num_actions=8, state_storage="nodes", prior="uniform", c_puct=1.0,
-        dirichlet_weight=0.0, temperature=0,
-    ),
-    "lazy-density": SearchConfig(
-        num_simulations=24, num_actions=4, expand="lazy", c_puct=0.5, discount=0.9,
-        dirichlet_weight=0.0, temperature_mode="greedy",
-    ),
+  "all-edges-density-noise": SearchConfig(num_simulations=16, num_actions=8, temperature=0),
+  # Also the S = 16 point of the concentration test.
+  "all-nodes-uniform": SearchConfig(
+    num_simulations=16,
+    num_actions=8,
+    state_storage="nodes",
+    prior="uniform",
+    c_puct=1.0,
+    dirichlet_weight=0.0,
+    temperature=0,
+  ),
+  "lazy-density": SearchConfig(
+    num_simulations=24,
+    num_actions=4,
+    expand="lazy",
+    c_puct=0.5,
+    discount=0.9,
+    dirichlet_weight=0.0,
+    temperature_mode="greedy",
+  ),
 }
 
 
@@ -148,8 +158,13 @@ def test_matches_numpy_reference(name, where):
   for b in range(BATCH):
     state = (np.asarray(roots.core[b], np.float64), int(roots.time[b]))
     ref = reference_mcts.run(
-        np_env, np_policy, np_value, state, out.tree.children_actions[b], out.dirichlet_noise[b],
-        config,
+      np_env,
+      np_policy,
+      np_value,
+      state,
+      out.tree.children_actions[b],
+      out.dirichlet_noise[b],
+      config,
     )
     np.testing.assert_array_equal(out.visits[b], ref["visits"])
     np.testing.assert_allclose(out.children_q[b], ref["q"], rtol=1e-4, atol=1e-5)
@@ -163,7 +178,7 @@ def test_matches_numpy_reference(name, where):
   # Eq. (3) by hand: mu_TS is the visit-weighted mean of the root's children.
   weights = out.visits / config.num_simulations
   np.testing.assert_allclose(
-      out.mean, np.einsum("bk,bka->ba", weights, out.children_actions), rtol=1e-5, atol=1e-6
+    out.mean, np.einsum("bk,bka->ba", weights, out.children_actions), rtol=1e-5, atol=1e-6
   )
 
 
@@ -241,16 +256,24 @@ def test_make_search_fn_traces_once():
 # 5-6. Edge cases (no NaN: see the autouse fixture); parallel simulations; invariants.
 
 EDGE_CONFIGS = {
-    # P = 4 with K = 8: a round's leaves are distinct edges, so no simulation is dropped.
-    "parallel": SearchConfig(
-        num_simulations=16, num_actions=8, parallel_simulations=4, dirichlet_weight=0.0,
-        temperature_mode="softmax", temperature=1.0,
-    ),
-    # K = 1 and P = 4: a fresh node has one edge, so some simulations collide and are dropped.
-    "lazy-parallel-k1": SearchConfig(
-        num_simulations=8, num_actions=1, expand="lazy", parallel_simulations=4,
-        dirichlet_weight=0.0, virtual_loss=3.0,
-    ),
+  # P = 4 with K = 8: a round's leaves are distinct edges, so no simulation is dropped.
+  "parallel": SearchConfig(
+    num_simulations=16,
+    num_actions=8,
+    parallel_simulations=4,
+    dirichlet_weight=0.0,
+    temperature_mode="softmax",
+    temperature=1.0,
+  ),
+  # K = 1 and P = 4: a fresh node has one edge, so some simulations collide and are dropped.
+  "lazy-parallel-k1": SearchConfig(
+    num_simulations=8,
+    num_actions=1,
+    expand="lazy",
+    parallel_simulations=4,
+    dirichlet_weight=0.0,
+    virtual_loss=3.0,
+  ),
 }
 
 
@@ -259,9 +282,9 @@ def test_edge_cases_and_invariants(name):
   """Done states, equal Qs, zero-width policies, K = 1, collisions: no NaN, invariants hold."""
   config = EDGE_CONFIGS[name]
   cases = [
-      make_roots(4),  # ordinary
-      edge_roots(),  # terminations and truncations in the tree
-      make_roots(4, time=ENV.episode_length),  # every child truncated
+    make_roots(4),  # ordinary
+    edge_roots(),  # terminations and truncations in the tree
+    make_roots(4, time=ENV.episode_length),  # every child truncated
   ]
   for theta in (THETA, ZERO_THETA):  # ZERO_THETA: equal Qs, zero-width policy
     for roots in cases:
@@ -299,28 +322,33 @@ def test_decision_temperature():
 
 
 @pytest.mark.parametrize(
-    "kwargs",
-    [
-        {"num_actions": 0},
-        {"num_simulations": 0},
-        {"num_simulations": 32, "parallel_simulations": 5},
-        {"prior": "flat"},
-        {"expand": "some"},
-        {"state_storage": "disk"},
-        {"temperature_mode": "softmax", "temperature": 0.0},
-        {"dirichlet_weight": 1.5},
-        {"c_puct": -1.0},
-    ],
+  "kwargs",
+  [
+    {"num_actions": 0},
+    {"num_simulations": 0},
+    {"num_simulations": 32, "parallel_simulations": 5},
+    {"prior": "flat"},
+    {"expand": "some"},
+    {"state_storage": "disk"},
+    {"temperature_mode": "softmax", "temperature": 0.0},
+    {"dirichlet_weight": 1.5},
+    {"c_puct": -1.0},
+  ],
 )
 def test_config_validation(kwargs):
   with pytest.raises(ValueError, match="SearchConfig"):
     SearchConfig(**kwargs)
 
 
-@pytest.mark.parametrize("expand, storage, steps, calls", [
-    ("all", "edges", 3 * 4 * 9, 1 + 8), ("all", "nodes", 3 * 4 * 9 + 3 * 8, 1 + 2 * 8),
-    ("lazy", "nodes", 3 * 8, 8), ("lazy", "edges", 3 * 8, 8),
-])
+@pytest.mark.parametrize(
+  "expand, storage, steps, calls",
+  [
+    ("all", "edges", 3 * 4 * 9, 1 + 8),
+    ("all", "nodes", 3 * 4 * 9 + 3 * 8, 1 + 2 * 8),
+    ("lazy", "nodes", 3 * 8, 8),
+    ("lazy", "edges", 3 * 8, 8),
+  ],
+)
 def test_env_step_account_matches_the_search(expand, storage, steps, calls, monkeypatch):
   """SearchConfig.env_steps/env_calls (sweep's estimate, bench_search) count what search() steps."""
   config = SearchConfig(num_simulations=8, num_actions=4, expand=expand, state_storage=storage)
@@ -340,8 +368,11 @@ def test_env_step_account_matches_the_search(expand, storage, steps, calls, monk
   value = lambda obs: jnp.zeros(obs.shape[:-1])
   monkeypatch.setattr(search_lib, "_step", lambda _, s, a: counting_step(s, a))
   # fori_loop traces its body once: this counts the root's call, then one round's.
-  jax.eval_shape(lambda r, k: search_lib.search(policy, value, step_fn, r, k, config),
-                 roots, jax.random.PRNGKey(1))
+  jax.eval_shape(
+    lambda r, k: search_lib.search(policy, value, step_fn, r, k, config),
+    roots,
+    jax.random.PRNGKey(1),
+  )
   rounds = config.num_rounds
   root_calls = 0 if config.lazy else 1
   round_calls = counter["calls"] - root_calls
@@ -365,6 +396,9 @@ def test_config_defaults_are_table_2():
   assert (c.num_simulations, c.num_actions, c.c_puct) == (32, 32, 3.0)
   assert (c.dirichlet_alpha, c.dirichlet_weight, c.discount, c.temperature) == (1.75, 0.5, 0.99, 5)
   assert (c.prior, c.expand, c.parallel_simulations, c.temperature_mode) == (
-      "density", "all", 1, "threshold"
+    "density",
+    "all",
+    1,
+    "threshold",
   )
   assert hash(c) == hash(SearchConfig()) and c.num_nodes == 33

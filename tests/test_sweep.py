@@ -16,13 +16,29 @@ from tpo_jax import report, stats, sweep
 EXPERIMENTS = os.path.join(os.path.dirname(__file__), "..", "experiments")
 # 4 iterations of 8 envs x 8 steps, 8-step episodes (so every iteration ends some), a checkpoint
 # every iteration (so a killed TPO branch has one to resume from), no evaluation but the last.
-TINY = dict(num_envs=8, unroll_length=8, minibatch_size=32, num_epochs=1, total_steps=8 * 8 * 4,
-            num_simulations=2, num_evals=0, num_eval_envs=2, episode_length=8, checkpoint_every=1)
+TINY = dict(
+  num_envs=8,
+  unroll_length=8,
+  minibatch_size=32,
+  num_epochs=1,
+  total_steps=8 * 8 * 4,
+  num_simulations=2,
+  num_evals=0,
+  num_eval_envs=2,
+  episode_length=8,
+  checkpoint_every=1,
+)
 
 
 def _tiny_spec(**changes):
-  data = {"name": "tiny", "envs": ["point"], "seeds": 2, "mode": "pair", "overrides": TINY,
-          "axes": {"num_actions": [2, 4]}}
+  data = {
+    "name": "tiny",
+    "envs": ["point"],
+    "seeds": 2,
+    "mode": "pair",
+    "overrides": TINY,
+    "axes": {"num_actions": [2, 4]},
+  }
   return sweep.parse_spec({**data, **changes})
 
 
@@ -48,8 +64,13 @@ def test_tiny_sweep_runs_every_point_and_reports(tiny):
         assert os.path.isfile(os.path.join(run.run_dir, branch, name)), (branch, name)
     assert os.path.isfile(os.path.join(run.run_dir, "summary.json"))
   made = sorted(os.listdir(os.path.join(out, "report")))
-  assert made == ["ablation.png", "curves_num_actions=2.png", "curves_num_actions=4.png",
-                  "final_returns.md", "report.json"]
+  assert made == [
+    "ablation.png",
+    "curves_num_actions=2.png",
+    "curves_num_actions=4.png",
+    "final_returns.md",
+    "report.json",
+  ]
   for name in made:
     if name.endswith(".png"):
       with open(os.path.join(out, "report", name), "rb") as f:
@@ -101,7 +122,9 @@ def test_changed_config_does_not_reuse_a_run_dir(tiny):
     sweep.plan(spec, out)
 
 
-@pytest.mark.parametrize("changes, message", [
+@pytest.mark.parametrize(
+  "changes, message",
+  [
     ({"axes": {"num_action": [2, 4]}}, "unknown axis 'num_action': not a Config field"),
     ({"envs": ["point", "pointy"]}, "unknown env 'pointy'; valid envs: "),
     ({"axes": {"num_actions": []}}, "empty grid: axis 'num_actions' has no values"),
@@ -111,10 +134,18 @@ def test_changed_config_does_not_reuse_a_run_dir(tiny):
     ({"axes": {"seed": [0, 1]}}, "'seed' cannot be an axis"),
     ({"mode": "ppo"}, "axis 'num_actions' only acts in the TPO phase"),
     ({"colour": "red"}, "unknown key 'colour'"),
-])
+  ],
+)
 def test_broken_spec_fails_before_anything_runs(tmp_path, capsys, changes, message):
-  data = {"name": "bad", "envs": ["point"], "seeds": 2, "mode": "pair", "overrides": TINY,
-          "axes": {"num_actions": [2, 4]}, **changes}
+  data = {
+    "name": "bad",
+    "envs": ["point"],
+    "seeds": 2,
+    "mode": "pair",
+    "overrides": TINY,
+    "axes": {"num_actions": [2, 4]},
+    **changes,
+  }
   path = tmp_path / "bad.json"
   path.write_text(json.dumps(data))
   out = tmp_path / "results"
@@ -128,8 +159,10 @@ def test_bad_json_and_cli_flags_are_one_line(tmp_path, capsys):
   path = tmp_path / "broken.json"
   path.write_text('{"name": "x",')
   assert sweep.main(["run", str(path)]) == 2
-  assert sweep.main(["run", os.path.join(EXPERIMENTS, "table3.json"), "--set", "nope=1",
-                     "--dry-run"]) == 2
+  assert (
+    sweep.main(["run", os.path.join(EXPERIMENTS, "table3.json"), "--set", "nope=1", "--dry-run"])
+    == 2
+  )
   assert sweep.main(["report", str(tmp_path / "missing")]) == 2
   err = capsys.readouterr().err.splitlines()
   assert len(err) == 3 and all(e.startswith("error: ") for e in err), err
@@ -154,8 +187,10 @@ def test_table3_spec_is_the_paper_setup():
   assert spec.envs == ("ant", "halfcheetah", "hopper", "humanoid", "swimmer", "walker2d")
   assert spec.seeds == (0, 1, 2, 3, 4) and spec.mode == "pair"
   runs = sweep.plan(spec, "unused")
-  assert {(r.config.total_steps, r.config.switch_ratio, r.config.num_actions,
-           r.config.num_simulations) for r in runs} == {(4_000_000, 0.5, 32, 32)}
+  assert {
+    (r.config.total_steps, r.config.switch_ratio, r.config.num_actions, r.config.num_simulations)
+    for r in runs
+  } == {(4_000_000, 0.5, 32, 32)}
 
 
 def test_cost_estimate_by_hand():
@@ -171,21 +206,31 @@ def test_cost_estimate_by_hand():
   assert cost.seconds == pytest.approx(cost.batched_steps * 0.060)
   lazy = sweep.estimate(config_lib.make("hopper", overrides={"expand": "lazy"}), "tpo")
   assert lazy.search_steps == 977 * 2048 * 32 and lazy.batched_steps == (
-      976 * 16 + 977 * 16 * 33 + 2 * 1000)
+    976 * 16 + 977 * 16 * 33 + 2 * 1000
+  )
 
 
 def test_cli_overrides_and_small():
   spec = sweep.load_spec(os.path.join(EXPERIMENTS, "fig4_num_actions.json"))
-  spec = sweep.apply_cli(spec, envs="point", seeds="0-2",
-                         sets=["num_actions=8", "learning_rate=1e-3", "vmap_seeds=false"],
-                         small=True)
+  spec = sweep.apply_cli(
+    spec,
+    envs="point",
+    seeds="0-2",
+    sets=["num_actions=8", "learning_rate=1e-3", "vmap_seeds=false"],
+    small=True,
+  )
   runs = sweep.plan(spec, "unused")
   assert [(r.env, r.seeds, r.point) for r in runs] == [
-      ("point", (s,), (("num_actions", 8),)) for s in range(3)]
+    ("point", (s,), (("num_actions", 8),)) for s in range(3)
+  ]
   c = runs[0].config
   smoke = config_lib.PRESETS["smoke"]
   assert (c.preset, c.total_steps, c.num_envs, c.learning_rate) == (
-      "smoke", smoke["total_steps"], smoke["num_envs"], 1e-3)
+    "smoke",
+    smoke["total_steps"],
+    smoke["num_envs"],
+    1e-3,
+  )
   vmapped = sweep.plan(sweep.apply_cli(spec, sets=["vmap_seeds=true"]), "unused")
   assert len(vmapped) == 1 and vmapped[0].config.num_seeds == 3
   assert vmapped[0].run_dir.endswith(os.path.join("num_actions=8", "seeds0_1_2"))
@@ -221,9 +266,18 @@ def test_report_of_vmapped_and_resumed_runs(tmp_path):
   for name, per_seed in (("per_seed", True), ("means", False)):
     run_dir = tmp_path / name / "point" / "base" / "seeds0_1_2"
     run_dir.mkdir(parents=True)
-    (run_dir / "run.json").write_text(json.dumps(
-        {"env": "point", "seeds": [0, 1, 2], "point": {}, "mode": "ppo",
-         "config": config.to_dict(), "device": "cpu"}))
+    (run_dir / "run.json").write_text(
+      json.dumps(
+        {
+          "env": "point",
+          "seeds": [0, 1, 2],
+          "point": {},
+          "mode": "ppo",
+          "config": config.to_dict(),
+          "device": "cpu",
+        }
+      )
+    )
     rows = []
     for it in (1, 2, 3, 2, 3, 4):  # killed after 3, resumed from the checkpoint at 1
       row = {"env_steps": it * 64, "train/return": None if it == 1 else -float(it)}
@@ -242,8 +296,11 @@ def test_report_of_vmapped_and_resumed_runs(tmp_path):
   assert mean.seed == "0-2 (mean of 3)" and mean.finals == {"ppo": -4.0}
   assert np.isnan(mean.curves["ppo"][1][0])
   paths = report.write_report(str(tmp_path / "per_seed"))
-  assert sorted(os.path.basename(p) for p in paths) == ["curves.png", "final_returns.md",
-                                                            "report.json"]
+  assert sorted(os.path.basename(p) for p in paths) == [
+    "curves.png",
+    "final_returns.md",
+    "report.json",
+  ]
   table = open(paths[1]).read()
   assert "| point | ours | 3 | -6.00 | -5.00 | -4.00 |" in table
 

@@ -13,8 +13,15 @@ from tpo_jax import envs, train_step
 
 
 def _point_config(**overrides):
-  base = dict(num_envs=16, unroll_length=16, minibatch_size=64, num_epochs=4,
-              total_steps=16 * 16 * 30, num_simulations=4, num_actions=4)
+  base = dict(
+    num_envs=16,
+    unroll_length=16,
+    minibatch_size=64,
+    num_epochs=4,
+    total_steps=16 * 16 * 30,
+    num_simulations=4,
+    num_actions=4,
+  )
   return config_lib.make("point", overrides={**base, **overrides})
 
 
@@ -153,10 +160,13 @@ def test_tpo_improves_on_the_ppo_checkpoint_it_starts_from():
   assert after > before + 0.3, (before, after)
 
 
-@pytest.mark.xfail(strict=True, reason="known shortfall (docs/fidelity.md): after 6 PPO "
-                   "iterations the critic explains none of the return's variance (-0.26), the "
-                   "search ranks children by r + gamma v(s') and the default TPO phase degrades "
-                   "the mean: -1.36 -> -21.5 measured (PPO continued: -0.22)")
+@pytest.mark.xfail(
+  strict=True,
+  reason="known shortfall (docs/fidelity.md): after 6 PPO "
+  "iterations the critic explains none of the return's variance (-0.26), the "
+  "search ranks children by r + gamma v(s') and the default TPO phase degrades "
+  "the mean: -1.36 -> -21.5 measured (PPO continued: -0.22)",
+)
 def test_default_tpo_improves_on_a_lightly_trained_point_policy():
   before, after = _tpo_gain_on_point()
   assert after > before + 0.3, (before, after)
@@ -176,10 +186,12 @@ def test_replay_keeps_raw_observations_normalised_with_current_statistics():
   np.testing.assert_allclose(state.replay.obs[0, 0], first_obs)  # raw, not normalised
   state, _ = step_fn(state, jnp.asarray(True))
   nets = train_step.make_networks(c, env)
-  data = train_step.tpo_data(c, nets, state.params, state.obs_stats, state.reward_stats,
-                             state.replay)
-  np.testing.assert_allclose(data.obs[0, 0], normalizer.normalize(state.obs_stats, first_obs),
-                             rtol=1e-6)
+  data = train_step.tpo_data(
+    c, nets, state.params, state.obs_stats, state.reward_stats, state.replay
+  )
+  np.testing.assert_allclose(
+    data.obs[0, 0], normalizer.normalize(state.obs_stats, first_obs), rtol=1e-6
+  )
   assert float(jnp.min(data.weight)) == 1.0  # both slots hold a rollout
 
 
@@ -207,8 +219,9 @@ def tpo_from_saved_pendulum_checkpoint(**overrides):
   env = envs.load("pendulum", c.episode_length)
   init_fn, step_fn = train_step.make_train_step(c, env, ("tpo",))
   target = jax.jit(init_fn)(jax.random.PRNGKey(1))
-  state, _ = checkpoint.restore(os.path.join(fixture.HERE, "checkpoints"), target,
-                                train_cli._expected_meta(c, env))
+  state, _ = checkpoint.restore(
+    os.path.join(fixture.HERE, "checkpoints"), target, train_cli._expected_meta(c, env)
+  )
   probe = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(5), 256)).obs
   before = _policy_std_and_eval(c, env, state, probe)
   step_fn = jax.jit(step_fn)
@@ -231,10 +244,13 @@ def test_tpo_from_a_saved_pendulum_checkpoint_keeps_its_std(pendulum_guard):
   assert std_after > 0.5 * std_before, (std_before, std_after)
 
 
-@pytest.mark.xfail(strict=True, reason="known shortfall (docs/fidelity.md): from this lightly "
-                   "trained checkpoint (-813 train return) 8 TPO iterations lower the "
-                   "deterministic return, -243 -> -594 measured (PPO continued 8 iterations "
-                   "lowers it too, to -432); strict, so a fix shows up")
+@pytest.mark.xfail(
+  strict=True,
+  reason="known shortfall (docs/fidelity.md): from this lightly "
+  "trained checkpoint (-813 train return) 8 TPO iterations lower the "
+  "deterministic return, -243 -> -594 measured (PPO continued 8 iterations "
+  "lowers it too, to -432); strict, so a fix shows up",
+)
 def test_tpo_from_a_saved_pendulum_checkpoint_keeps_its_deterministic_return(pendulum_guard):
   (_, ret_before), (_, ret_after) = pendulum_guard
   assert ret_after >= ret_before, (ret_before, ret_after)

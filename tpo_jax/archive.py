@@ -42,12 +42,17 @@ def pack(run_dir: str, out_dir: str, max_bytes: int = 15 * 2**20) -> list[str]:
   os.makedirs(out_dir, exist_ok=True)
   parts, paths = [], []
   for index, start in enumerate(range(0, max(len(data), 1), max_bytes)):
-    chunk = data[start:start + max_bytes]
+    chunk = data[start : start + max_bytes]
     path = os.path.join(out_dir, f"{name}.tar.gz.{index:03d}")
     with open(path, "wb") as f:
       f.write(chunk)
-    parts.append({"file": os.path.basename(path), "bytes": len(chunk),
-                  "sha256": hashlib.sha256(chunk).hexdigest()})
+    parts.append(
+      {
+        "file": os.path.basename(path),
+        "bytes": len(chunk),
+        "sha256": hashlib.sha256(chunk).hexdigest(),
+      }
+    )
     paths.append(path)
   manifest = os.path.join(out_dir, f"{name}.{MANIFEST}")
   with open(manifest, "w") as f:
@@ -81,8 +86,11 @@ def unpack(parts_dir: str, run_root: str) -> str:
   os.makedirs(run_root, exist_ok=True)
   with tarfile.open(fileobj=io.BytesIO(b"".join(chunks)), mode="r:gz") as tar:
     for member in tar.getmembers():  # nothing may land outside <run_root>/<name>/
-      if not (member.name == name or member.name.startswith(name + "/")) or member.issym() \
-          or member.islnk():
+      if (
+        not (member.name == name or member.name.startswith(name + "/"))
+        or member.issym()
+        or member.islnk()
+      ):
         raise ArchiveError(f"archive member {member.name!r} is outside the run folder")
     tar.extractall(run_root, filter="data")
   return target

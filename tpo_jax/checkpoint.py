@@ -48,7 +48,8 @@ class CheckpointError(RuntimeError):
 
 def _is_step_dir(path: str) -> bool:
   return os.path.isdir(os.path.join(path, "state")) or os.path.isfile(
-      os.path.join(path, "_CHECKPOINT_METADATA"))
+    os.path.join(path, "_CHECKPOINT_METADATA")
+  )
 
 
 def resolve(path: str) -> tuple[str, int]:
@@ -61,8 +62,9 @@ def resolve(path: str) -> tuple[str, int]:
     if not name.isdigit():
       raise CheckpointError(f"{path} is not a checkpoint step folder (expected a number)")
     return os.path.dirname(path), int(name)
-  directory = os.path.join(path, "checkpoints") if os.path.isdir(
-      os.path.join(path, "checkpoints")) else path
+  directory = (
+    os.path.join(path, "checkpoints") if os.path.isdir(os.path.join(path, "checkpoints")) else path
+  )
   steps = _complete_steps(directory)
   if not steps:
     raise CheckpointError(f"no complete checkpoint under {path}")
@@ -72,8 +74,11 @@ def resolve(path: str) -> tuple[str, int]:
 def _complete_steps(directory: str) -> list[int]:
   if not os.path.isdir(directory):
     return []
-  return sorted(int(n) for n in os.listdir(directory)
-                if n.isdigit() and os.path.isfile(os.path.join(directory, n, "commit_success.txt")))
+  return sorted(
+    int(n)
+    for n in os.listdir(directory)
+    if n.isdigit() and os.path.isfile(os.path.join(directory, n, "commit_success.txt"))
+  )
 
 
 def latest_complete(directory: str) -> int | None:
@@ -106,9 +111,11 @@ class Checkpointer:
       _clean_temporaries(self.directory)
     # Keep the latest `max_to_keep`, plus named steps forever (the PPO checkpoint at the switch).
     policy = pp.AnyPreservationPolicy(
-        [pp.LatestN(max_to_keep)] + ([pp.CustomSteps(list(keep_steps))] if keep_steps else []))
+      [pp.LatestN(max_to_keep)] + ([pp.CustomSteps(list(keep_steps))] if keep_steps else [])
+    )
     options = ocp.CheckpointManagerOptions(
-        create=True, enable_async_checkpointing=False, preservation_policy=policy)
+      create=True, enable_async_checkpointing=False, preservation_policy=policy
+    )
     self._manager = ocp.CheckpointManager(self.directory, options=options)
 
   def save(self, step: int, state: Any, meta: dict) -> None:
@@ -125,10 +132,10 @@ class Checkpointer:
       logger.setLevel(logging.CRITICAL)
     try:
       self._manager.save(
-          int(step),
-          args=ocp.args.Composite(state=ocp.args.StandardSave(state),
-                                  meta=ocp.args.JsonSave(meta)),
-          force=True)
+        int(step),
+        args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
+        force=True,
+      )
       self._manager.wait_until_finished()
       if jax.process_index() == 0:  # one writer of a multi-process run's shared folder
         write_manifest(step_dir)
@@ -140,8 +147,8 @@ class Checkpointer:
           shutil.rmtree(step_dir, ignore_errors=True)
       kept = latest_complete(self.directory)
       raise CheckpointError(
-          f"could not save checkpoint {step} in {self.directory} ({_reason(e)}); "
-          + (f"checkpoint {kept} is kept" if kept is not None else "no earlier checkpoint exists")
+        f"could not save checkpoint {step} in {self.directory} ({_reason(e)}); "
+        + (f"checkpoint {kept} is kept" if kept is not None else "no earlier checkpoint exists")
       ) from None
     finally:
       for logger, level in zip(quiet, levels, strict=True):
@@ -205,19 +212,22 @@ def verify(step_dir: str) -> None:
     with open(path) as f:
       saved = json.load(f)["files"]
   except (OSError, ValueError, KeyError, TypeError):
-    raise CheckpointError(f"checkpoint {step_dir} is corrupt: its {MANIFEST} does not "
-                          f"parse") from None
+    raise CheckpointError(
+      f"checkpoint {step_dir} is corrupt: its {MANIFEST} does not parse"
+    ) from None
   found = _files(step_dir)
   for rel, want in sorted(saved.items()):
     if rel not in found:
       raise CheckpointError(f"checkpoint {step_dir} is corrupt: {rel} is missing")
     size, crc = found[rel]
     if size != want.get("size"):
-      raise CheckpointError(f"checkpoint {step_dir} is corrupt: {rel} is {size} bytes, saved "
-                            f"as {want.get('size')}")
+      raise CheckpointError(
+        f"checkpoint {step_dir} is corrupt: {rel} is {size} bytes, saved as {want.get('size')}"
+      )
     if crc != want.get("crc32"):
-      raise CheckpointError(f"checkpoint {step_dir} is corrupt: {rel} does not match its "
-                            f"saved checksum")
+      raise CheckpointError(
+        f"checkpoint {step_dir} is corrupt: {rel} does not match its saved checksum"
+      )
 
 
 def newest_intact(directory: str) -> tuple[int | None, list[tuple[int, str]]]:
@@ -234,8 +244,9 @@ def newest_intact(directory: str) -> tuple[int | None, list[tuple[int, str]]]:
 
 def set_aside(directory: str, step: int) -> str:
   """Moves a damaged step out of the checkpoints folder (kept, never deleted); returns where."""
-  target = os.path.join(os.path.dirname(os.path.abspath(directory)), "damaged_checkpoints",
-                        str(step))
+  target = os.path.join(
+    os.path.dirname(os.path.abspath(directory)), "damaged_checkpoints", str(step)
+  )
   if os.path.exists(target):
     target += f"-{len(os.listdir(os.path.dirname(target)))}"
   os.makedirs(os.path.dirname(target), exist_ok=True)
@@ -257,8 +268,9 @@ def read_meta(path: str) -> tuple[str, int, dict]:
     meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
     manager.close()
   except Exception as e:  # orbax raises many kinds on a damaged folder
-    raise CheckpointError(f"checkpoint {step_dir} is corrupt: cannot read its metadata "
-                          f"({_reason(e)})") from None
+    raise CheckpointError(
+      f"checkpoint {step_dir} is corrupt: cannot read its metadata ({_reason(e)})"
+    ) from None
   if not isinstance(meta, dict) or "config" not in meta:
     raise CheckpointError(f"checkpoint {step_dir} has no config in its metadata")
   return directory, step, meta
@@ -274,7 +286,8 @@ def check_compatible(meta: dict, expected: dict, path: str) -> None:
       want = tuple(want)
     if saved != want:
       raise CheckpointError(
-          f"checkpoint {path} does not match this run: {key} is {saved} there, {want} here")
+        f"checkpoint {path} does not match this run: {key} is {saved} there, {want} here"
+      )
 
 
 def restore(path: str, target: Any, expected: dict) -> tuple[Any, dict]:
@@ -285,29 +298,35 @@ def restore(path: str, target: Any, expected: dict) -> tuple[Any, dict]:
   try:
     manager = ocp.CheckpointManager(directory)
     state = manager.restore(
-        step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))).state
+      step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
+    ).state
     manager.close()
   except Exception as e:
-    raise CheckpointError(f"checkpoint {directory}/{step} is corrupt or does not match this "
-                          f"program's state ({_reason(e)})") from None
+    raise CheckpointError(
+      f"checkpoint {directory}/{step} is corrupt or does not match this "
+      f"program's state ({_reason(e)})"
+    ) from None
   # Zero-size leaves were stored as one element; give them back their real (empty) shape.
-  state = jax.tree.map(lambda r, t: jnp.zeros(t.shape, t.dtype) if np.size(t) == 0 else r,
-                       state, target)
+  state = jax.tree.map(
+    lambda r, t: jnp.zeros(t.shape, t.dtype) if np.size(t) == 0 else r, state, target
+  )
   _check_shapes(state, target, f"{directory}/{step}")
   return state, meta
 
 
 def _check_shapes(restored: Any, target: Any, where: str) -> None:
   bad = [
-      (jax.tree_util.keystr(k), np.shape(a), np.shape(b))
-      for (k, a), b in zip(jax.tree_util.tree_leaves_with_path(restored), jax.tree.leaves(target),
-                           strict=True)
-      if np.shape(a) != np.shape(b)
+    (jax.tree_util.keystr(k), np.shape(a), np.shape(b))
+    for (k, a), b in zip(
+      jax.tree_util.tree_leaves_with_path(restored), jax.tree.leaves(target), strict=True
+    )
+    if np.shape(a) != np.shape(b)
   ]
   if bad:
     k, a, b = bad[0]
-    raise CheckpointError(f"checkpoint {where} does not match this run: {k} has shape {a}, "
-                          f"expected {b}")
+    raise CheckpointError(
+      f"checkpoint {where} does not match this run: {k} has shape {a}, expected {b}"
+    )
 
 
 def restore_raw(path: str) -> tuple[dict, dict]:
@@ -319,17 +338,21 @@ def restore_raw(path: str) -> tuple[dict, dict]:
   """
   directory, step, meta = read_meta(path)
   try:
-    manager = ocp.CheckpointManager(directory, item_handlers={
-        "state": ocp.StandardCheckpointHandler(), "meta": ocp.JsonCheckpointHandler()})
+    manager = ocp.CheckpointManager(
+      directory,
+      item_handlers={"state": ocp.StandardCheckpointHandler(), "meta": ocp.JsonCheckpointHandler()},
+    )
     device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
-                            manager.item_metadata(step)["state"])
+    abstract = jax.tree.map(
+      lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
+      manager.item_metadata(step)["state"],
+    )
     state = manager.restore(
-        step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))).state
+      step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
+    ).state
     manager.close()
   except Exception as e:
-    raise CheckpointError(
-        f"checkpoint {directory}/{step} is corrupt ({_reason(e)})") from None
+    raise CheckpointError(f"checkpoint {directory}/{step} is corrupt ({_reason(e)})") from None
   return state, meta
 
 
@@ -367,17 +390,20 @@ def load_agent(path: str) -> Agent:
     params = networks_lib.Params(policy=raw["params"]["policy"], value=raw["params"]["value"])
     stats = normalizer.RunningStats(**raw["obs_stats"])
   except (KeyError, TypeError, ValueError):
-    raise CheckpointError(f"checkpoint {where} holds no policy (parameters, normaliser or sizes "
-                          f"missing)") from None
+    raise CheckpointError(
+      f"checkpoint {where} holds no policy (parameters, normaliser or sizes missing)"
+    ) from None
   networks = networks_lib.make_networks(*sizes, config.hidden_sizes, config.init_std)
   if config.num_seeds > 1:  # a vmapped-seeds run: take the first seed
     params, stats = jax.tree.map(lambda x: x[0], (params, stats))
   expected = jax.eval_shape(networks.init, jax.random.PRNGKey(0))
-  shapes = lambda tree: sorted((jax.tree_util.keystr(k), np.shape(x))
-                               for k, x in jax.tree_util.tree_leaves_with_path(tree))
+  shapes = lambda tree: sorted(
+    (jax.tree_util.keystr(k), np.shape(x)) for k, x in jax.tree_util.tree_leaves_with_path(tree)
+  )
   if shapes(expected) != shapes(params):
-    raise CheckpointError(f"checkpoint {where}: its network parameters do not match the sizes "
-                          f"of its config")
+    raise CheckpointError(
+      f"checkpoint {where}: its network parameters do not match the sizes of its config"
+    )
   return Agent(config, networks, params, stats, meta, where, step)
 
 

@@ -117,49 +117,51 @@ class Config:
 BASE = Config()
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # The paper's budget: 4M steps, T = 2048 transitions per iteration, minibatch 128.
-    # 128 envs x 16 steps: MJX's batched step is launch-bound (~60 ms whether 1 or 8k envs),
-    # so 2M PPO steps cost 15.6k sequential steps, and each env still plays 31 whole episodes.
-    "paper": {},
-    # GPU throughput: many envs, larger minibatches (same number of minibatches per epoch).
-    "fast": {
-        "num_envs": 2048,
-        "unroll_length": 16,
-        "minibatch_size": 2048,
-        "total_steps": 50_000_000,
-        "num_epochs": 4,
-        "num_eval_envs": 128,
-        "checkpoint_every": 20,
-    },
-    # A few minutes on CPU: the whole pipeline, tiny numbers.
-    "smoke": {
-        "num_envs": 8,
-        "unroll_length": 16,
-        "minibatch_size": 32,
-        "total_steps": 8 * 16 * 4,
-        "num_epochs": 2,
-        "num_simulations": 4,
-        "num_actions": 4,
-        "episode_length": 32,
-        "num_evals": 1,
-        "num_eval_envs": 2,
-        "checkpoint_every": 2,
-    },
+  # The paper's budget: 4M steps, T = 2048 transitions per iteration, minibatch 128.
+  # 128 envs x 16 steps: MJX's batched step is launch-bound (~60 ms whether 1 or 8k envs),
+  # so 2M PPO steps cost 15.6k sequential steps, and each env still plays 31 whole episodes.
+  "paper": {},
+  # GPU throughput: many envs, larger minibatches (same number of minibatches per epoch).
+  "fast": {
+    "num_envs": 2048,
+    "unroll_length": 16,
+    "minibatch_size": 2048,
+    "total_steps": 50_000_000,
+    "num_epochs": 4,
+    "num_eval_envs": 128,
+    "checkpoint_every": 20,
+  },
+  # A few minutes on CPU: the whole pipeline, tiny numbers.
+  "smoke": {
+    "num_envs": 8,
+    "unroll_length": 16,
+    "minibatch_size": 32,
+    "total_steps": 8 * 16 * 4,
+    "num_epochs": 2,
+    "num_simulations": 4,
+    "num_actions": 4,
+    "episode_length": 32,
+    "num_evals": 1,
+    "num_eval_envs": 2,
+    "checkpoint_every": 2,
+  },
 }
 
 # Per-env diffs, by preset ("*" applies to every preset).
 ENV_DIFFS: dict[str, dict[str, dict[str, Any]]] = {
-    # The proving ground (gymnax): the Gym tasks' own time limits.
-    "pendulum": {"*": {"episode_length": 200}, "smoke": {"episode_length": 32}},
-    # 999-step episodes: 32 envs x 64 steps keeps T = 2048 and finishes an episode of every env
-    # each 16 iterations (128 x 16 would take 62, so a 100-iteration run would end few).
-    "mountaincar": {"*": {"episode_length": 999},
-                    "paper": {"num_envs": 32, "unroll_length": 64},
-                    "smoke": {"episode_length": 32}},
-    "point": {
-        "*": {"episode_length": 50},
-        "paper": {"total_steps": 2048 * 40, "num_envs": 64, "unroll_length": 32},
-    },
+  # The proving ground (gymnax): the Gym tasks' own time limits.
+  "pendulum": {"*": {"episode_length": 200}, "smoke": {"episode_length": 32}},
+  # 999-step episodes: 32 envs x 64 steps keeps T = 2048 and finishes an episode of every env
+  # each 16 iterations (128 x 16 would take 62, so a 100-iteration run would end few).
+  "mountaincar": {
+    "*": {"episode_length": 999},
+    "paper": {"num_envs": 32, "unroll_length": 64},
+    "smoke": {"episode_length": 32},
+  },
+  "point": {
+    "*": {"episode_length": 50},
+    "paper": {"total_steps": 2048 * 40, "num_envs": 64, "unroll_length": 32},
+  },
 }
 
 
@@ -240,15 +242,29 @@ def validate(c: Config) -> None:
     if not ok:
       raise ConfigError(message)
 
-  for name in ("total_steps", "num_envs", "unroll_length", "episode_length", "num_epochs",
-               "minibatch_size", "num_seeds", "num_eval_envs", "checkpoint_every", "max_to_keep"):
+  for name in (
+    "total_steps",
+    "num_envs",
+    "unroll_length",
+    "episode_length",
+    "num_epochs",
+    "minibatch_size",
+    "num_seeds",
+    "num_eval_envs",
+    "checkpoint_every",
+    "max_to_keep",
+  ):
     need(getattr(c, name) > 0, f"{name} must be positive, got {getattr(c, name)}")
   need(0.0 <= c.switch_ratio <= 1.0, f"switch_ratio (rho) must be in [0, 1], got {c.switch_ratio}")
-  need(c.horizon % c.minibatch_size == 0,
-       f"minibatch_size {c.minibatch_size} must divide the horizon num_envs*unroll_length "
-       f"= {c.horizon}")
-  need(c.num_iterations >= 1,
-       f"total_steps {c.total_steps} is less than one iteration ({c.horizon} steps)")
+  need(
+    c.horizon % c.minibatch_size == 0,
+    f"minibatch_size {c.minibatch_size} must divide the horizon num_envs*unroll_length "
+    f"= {c.horizon}",
+  )
+  need(
+    c.num_iterations >= 1,
+    f"total_steps {c.total_steps} is less than one iteration ({c.horizon} steps)",
+  )
   need(0.0 < c.discount <= 1.0, f"discount must be in (0, 1], got {c.discount}")
   need(0.0 <= c.gae_lambda <= 1.0, f"gae_lambda must be in [0, 1], got {c.gae_lambda}")
   need(c.learning_rate > 0, f"learning_rate must be positive, got {c.learning_rate}")
@@ -257,10 +273,14 @@ def validate(c: Config) -> None:
   need(c.replay_iterations >= 0, f"replay_iterations must be >= 0, got {c.replay_iterations}")
   need(c.num_evals >= 0, f"num_evals must be >= 0, got {c.num_evals}")
   need(c.num_devices >= 0, f"num_devices must be >= 0 (0: all devices), got {c.num_devices}")
-  need(c.num_devices == 0 or c.num_envs % c.num_devices == 0,
-       f"num_envs {c.num_envs} must be divisible by num_devices {c.num_devices}")
-  need(len(c.hidden_sizes) >= 1 and all(h > 0 for h in c.hidden_sizes),
-       f"hidden_sizes must be positive widths, got {c.hidden_sizes}")
+  need(
+    c.num_devices == 0 or c.num_envs % c.num_devices == 0,
+    f"num_envs {c.num_envs} must be divisible by num_devices {c.num_devices}",
+  )
+  need(
+    len(c.hidden_sizes) >= 1 and all(h > 0 for h in c.hidden_sizes),
+    f"hidden_sizes must be positive widths, got {c.hidden_sizes}",
+  )
   # Optimisation and losses.
   need(c.seed >= 0, f"seed must be >= 0, got {c.seed}")
   need(c.max_grad_norm > 0, f"max_grad_norm must be positive, got {c.max_grad_norm}")

@@ -260,18 +260,18 @@ def _brax(name: str) -> Callable[[], Any]:
 
 # name -> constructor of the inner brax env (built lazily: MJX model building takes seconds).
 _MJX_TASKS: dict[str, Callable[[], Any]] = {
-    "ant": _brax("ant"),
-    "halfcheetah": _brax("halfcheetah"),
-    "hopper": _brax("hopper"),
-    "humanoid": _brax("humanoid"),
-    "swimmer": _make_mjx_swimmer,
-    "walker2d": _brax("walker2d"),
+  "ant": _brax("ant"),
+  "halfcheetah": _brax("halfcheetah"),
+  "hopper": _brax("hopper"),
+  "humanoid": _brax("humanoid"),
+  "swimmer": _make_mjx_swimmer,
+  "walker2d": _brax("walker2d"),
 }
 _TINY_TASKS: dict[str, Callable[..., Env]] = {"point": PointEnv}
 # name -> gymnax id of the proving-ground tasks.
 _GYMNAX_TASKS: dict[str, str] = {
-    "mountaincar": "MountainCarContinuous-v0",
-    "pendulum": "Pendulum-v1",
+  "mountaincar": "MountainCarContinuous-v0",
+  "pendulum": "Pendulum-v1",
 }
 
 MJX_ENVS: tuple[str, ...] = tuple(sorted(_MJX_TASKS))
@@ -280,12 +280,12 @@ ALL_ENVS: tuple[str, ...] = MJX_ENVS + GYMNAX_ENVS + tuple(sorted(_TINY_TASKS))
 
 # Table 1 of the paper (Gym v2 sizes), for the README's side-by-side table.
 PAPER_SIZES: dict[str, tuple[int, int, float]] = {
-    "ant": (111, 8, 1.0),
-    "halfcheetah": (17, 6, 1.0),
-    "hopper": (11, 3, 1.0),
-    "humanoid": (376, 17, 0.4),
-    "swimmer": (8, 2, 1.0),
-    "walker2d": (17, 6, 1.0),
+  "ant": (111, 8, 1.0),
+  "halfcheetah": (17, 6, 1.0),
+  "hopper": (11, 3, 1.0),
+  "humanoid": (376, 17, 0.4),
+  "swimmer": (8, 2, 1.0),
+  "walker2d": (17, 6, 1.0),
 }
 
 

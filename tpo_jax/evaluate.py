@@ -66,8 +66,9 @@ def _check_env(agent: Agent, env) -> None:
   for key in ("observation_size", "action_size"):
     saved, here = int(agent.meta[key]), int(getattr(env, key))
     if saved != here:
-      raise CheckpointError(f"checkpoint {agent.checkpoint} was saved with {key} {saved}; env "
-                            f"{env.name} has {here}")
+      raise CheckpointError(
+        f"checkpoint {agent.checkpoint} was saved with {key} {saved}; env {env.name} has {here}"
+      )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -104,16 +105,18 @@ def search_actor(agent: Agent, env, config) -> ActFn:
 
 def run_episodes(env, act_fn: ActFn, key, num_envs: int, record: bool = False):
   """`rollout.run_episodes` (the one evaluation loop), recording env 0's frames with `record`."""
-  return rollout_lib.run_episodes(env, act_fn, key, num_envs,
-                                  render_lib.frame_of if record else None)
+  return rollout_lib.run_episodes(
+    env, act_fn, key, num_envs, render_lib.frame_of if record else None
+  )
 
 
 def _first(count: int, x) -> Any:
   return x[:count]
 
 
-def evaluate_actor(env, act_fn: ActFn, key, num_episodes: int, batch_size: int,
-                   record: bool = False) -> dict:
+def evaluate_actor(
+  env, act_fn: ActFn, key, num_episodes: int, batch_size: int, record: bool = False
+) -> dict:
   """Runs `num_episodes` episodes in batches of `batch_size` (one compile); host numbers.
 
   Batch i uses `fold_in(key, i)`, so two actors given the same key start from the same states.
@@ -133,15 +136,15 @@ def evaluate_actor(env, act_fn: ActFn, key, num_episodes: int, batch_size: int,
   returns = np.concatenate(returns)[:num_episodes]
   lengths = np.concatenate(lengths)[:num_episodes]
   return {
-      "return_mean": float(np.mean(returns)),
-      "return_std": float(np.std(returns)),
-      "length_mean": float(np.mean(lengths)),
-      "length_std": float(np.std(lengths)),
-      "returns": [float(r) for r in returns],
-      "lengths": [int(n) for n in lengths],
-      "compile_s": round(compile_s, 3),
-      "run_s": round(time.time() - start, 3),
-      "frames": frames,
+    "return_mean": float(np.mean(returns)),
+    "return_std": float(np.std(returns)),
+    "length_mean": float(np.mean(lengths)),
+    "length_std": float(np.std(lengths)),
+    "returns": [float(r) for r in returns],
+    "lengths": [int(n) for n in lengths],
+    "compile_s": round(compile_s, 3),
+    "run_s": round(time.time() - start, 3),
+    "frames": frames,
   }
 
 
@@ -150,6 +153,7 @@ def evaluate_actor(env, act_fn: ActFn, key, num_episodes: int, batch_size: int,
 
 
 _Parser = cli.Parser  # one-line errors; negative numbers parse as values
+
 
 def _positive(text: str) -> int:
   value = int(text)
@@ -166,27 +170,54 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("checkpoint", help="a run folder, its checkpoints/ folder, or one step's folder")
   p.add_argument("--episodes", type=_positive, default=10, help="episodes per actor (default 10)")
   p.add_argument("--mode", choices=MODES, default="both", help="which actors (default both)")
-  p.add_argument("--out", default=None,
-                 help="results JSON (default <run>/eval-<step>.json; -2, -3, ... when it exists: "
-                      "never overwritten)")
-  p.add_argument("--render", default=None, metavar="OUT.html",
-                 help="write the first episode as an HTML viewer (no network, no GL)")
-  p.add_argument("--video", default=None, metavar="OUT.gif|OUT.mp4",
-                 help="write the first episode as a video (needs offscreen GL)")
-  p.add_argument("--render_actor", choices=ACTORS, default=None,
-                 help="whose episode to picture (default: policy, or search with --mode search)")
-  p.add_argument("--viewer", choices=render_lib.VIEWERS, default="canvas",
-                 help="canvas: self-contained (default); brax: brax's page, loads JS from CDNs")
+  p.add_argument(
+    "--out",
+    default=None,
+    help="results JSON (default <run>/eval-<step>.json; -2, -3, ... when it exists: "
+    "never overwritten)",
+  )
+  p.add_argument(
+    "--render",
+    default=None,
+    metavar="OUT.html",
+    help="write the first episode as an HTML viewer (no network, no GL)",
+  )
+  p.add_argument(
+    "--video",
+    default=None,
+    metavar="OUT.gif|OUT.mp4",
+    help="write the first episode as a video (needs offscreen GL)",
+  )
+  p.add_argument(
+    "--render_actor",
+    choices=ACTORS,
+    default=None,
+    help="whose episode to picture (default: policy, or search with --mode search)",
+  )
+  p.add_argument(
+    "--viewer",
+    choices=render_lib.VIEWERS,
+    default="canvas",
+    help="canvas: self-contained (default); brax: brax's page, loads JS from CDNs",
+  )
   p.add_argument("--video_size", default="640x480", help="WIDTHxHEIGHT (default 640x480)")
   p.add_argument("--num_simulations", type=_positive, default=None, help="S (default: saved)")
   p.add_argument("--num_actions", type=_positive, default=None, help="K (default: saved)")
-  p.add_argument("--temperature_mode", default=TEST_TIME_SEARCH["temperature_mode"],
-                 help="how the search picks its move (default greedy: most visited)")
-  p.add_argument("--dirichlet_weight", type=float, default=TEST_TIME_SEARCH["dirichlet_weight"],
-                 help="root noise weight (default 0 at test time)")
+  p.add_argument(
+    "--temperature_mode",
+    default=TEST_TIME_SEARCH["temperature_mode"],
+    help="how the search picks its move (default greedy: most visited)",
+  )
+  p.add_argument(
+    "--dirichlet_weight",
+    type=float,
+    default=TEST_TIME_SEARCH["dirichlet_weight"],
+    help="root noise weight (default 0 at test time)",
+  )
   p.add_argument("--episode_length", type=_positive, default=None, help="(default: saved)")
-  p.add_argument("--batch_size", type=_positive, default=None,
-                 help="episodes run in parallel (default: all)")
+  p.add_argument(
+    "--batch_size", type=_positive, default=None, help="episodes run in parallel (default: all)"
+  )
   p.add_argument("--seed", type=int, default=0, help="initial states (default 0)")
   return p
 
@@ -213,14 +244,19 @@ def default_out(run_dir: str, step: int) -> str:
 
 
 def _table(results: dict, header: str) -> str:
-  lines = [header, f"{'actor':<8}{'return mean':>13}{'std':>10}{'length mean':>13}{'std':>9}"
-                   f"{'compile s':>11}{'run s':>9}"]
+  lines = [
+    header,
+    f"{'actor':<8}{'return mean':>13}{'std':>10}{'length mean':>13}{'std':>9}"
+    f"{'compile s':>11}{'run s':>9}",
+  ]
   for actor in ACTORS:
     if actor in results:
       r = results[actor]
-      lines.append(f"{actor:<8}{r['return_mean']:>13.2f}{r['return_std']:>10.2f}"
-                   f"{r['length_mean']:>13.1f}{r['length_std']:>9.1f}{r['compile_s']:>11.1f}"
-                   f"{r['run_s']:>9.1f}")
+      lines.append(
+        f"{actor:<8}{r['return_mean']:>13.2f}{r['return_std']:>10.2f}"
+        f"{r['length_mean']:>13.1f}{r['length_std']:>9.1f}{r['compile_s']:>11.1f}"
+        f"{r['run_s']:>9.1f}"
+      )
   return "\n".join(lines)
 
 
@@ -247,11 +283,13 @@ def main(argv: list[str] | None = None) -> int:
     actors = ACTORS if args.mode == "both" else (args.mode,)
     render_actor = args.render_actor or actors[0]
     if render_actor not in actors and (args.render or args.video):
-      raise config_lib.ConfigError(f"--render_actor {render_actor} is not evaluated with "
-                                   f"--mode {args.mode}")
+      raise config_lib.ConfigError(
+        f"--render_actor {render_actor} is not evaluated with --mode {args.mode}"
+      )
     if args.render and not args.render.lower().endswith((".html", ".htm")):
-      raise config_lib.ConfigError(f"--render {args.render}: the viewer is a web page; name it "
-                                   f"*.html")
+      raise config_lib.ConfigError(
+        f"--render {args.render}: the viewer is a web page; name it *.html"
+      )
     if args.video:
       render_lib.check_video_path(args.video)
   except (config_lib.ConfigError, CheckpointError, render_lib.RenderError) as e:
@@ -276,8 +314,10 @@ def main(argv: list[str] | None = None) -> int:
     if "policy" in actors:
       act_fns["policy"] = policy_actor(agent)
     if "search" in actors:
-      overrides = {"temperature_mode": args.temperature_mode,
-                   "dirichlet_weight": args.dirichlet_weight}
+      overrides = {
+        "temperature_mode": args.temperature_mode,
+        "dirichlet_weight": args.dirichlet_weight,
+      }
       for name in ("num_simulations", "num_actions"):
         if getattr(args, name) is not None:
           overrides[name] = getattr(args, name)
@@ -289,25 +329,32 @@ def main(argv: list[str] | None = None) -> int:
   if (args.render or args.video) and not render_lib.can_render(env):
     for flag, path in (("--render", args.render), ("--video", args.video)):
       if path:
-        picture_failed(f"{flag} {path}", render_lib.RenderError(
-            f"env {env.name} has no MuJoCo model to draw (only the MJX tasks render)"))
+        picture_failed(
+          f"{flag} {path}",
+          render_lib.RenderError(
+            f"env {env.name} has no MuJoCo model to draw (only the MJX tasks render)"
+          ),
+        )
     args.render = args.video = None
 
   batch_size = min(args.batch_size or args.episodes, args.episodes)
   report = {
-      "checkpoint": agent.checkpoint,
-      "step": agent.step,
-      "env": env.name,
-      "episodes": args.episodes,
-      "episode_length": episode_length,
-      "seed": args.seed,
-      "batch_size": batch_size,
-      "device": str(jax.devices()[0].platform),
+    "checkpoint": agent.checkpoint,
+    "step": agent.step,
+    "env": env.name,
+    "episodes": args.episodes,
+    "episode_length": episode_length,
+    "seed": args.seed,
+    "batch_size": batch_size,
+    "device": str(jax.devices()[0].platform),
   }
   if search is not None:
     report["search_config"] = dataclasses.asdict(search)
-  print(f"evaluating {env.name} from {agent.checkpoint}: {args.episodes} episodes of up to "
-        f"{episode_length} steps per actor ({', '.join(actors)})", flush=True)
+  print(
+    f"evaluating {env.name} from {agent.checkpoint}: {args.episodes} episodes of up to "
+    f"{episode_length} steps per actor ({', '.join(actors)})",
+    flush=True,
+  )
   key = jax.random.PRNGKey(args.seed)
   frames = None
   for actor in actors:
@@ -315,8 +362,12 @@ def main(argv: list[str] | None = None) -> int:
     result = evaluate_actor(env, act_fns[actor], key, args.episodes, batch_size, record)
     if record:
       frames = result["frames"]
-      report["pictured"] = {"actor": actor, "episode": 0, "return": result["returns"][0],
-                            "length": result["lengths"][0]}
+      report["pictured"] = {
+        "actor": actor,
+        "episode": 0,
+        "return": result["returns"][0],
+        "length": result["lengths"][0],
+      }
     del result["frames"]
     report[actor] = result
   out = args.out or default_out(os.path.dirname(directory), step)
@@ -327,22 +378,28 @@ def main(argv: list[str] | None = None) -> int:
   pictures = {}
   if frames is not None:
     pictured = report["pictured"]
-    title = (f"{env.name} · {pictured['actor']} · checkpoint {step} · return "
-             f"{pictured['return']:.1f} over {pictured['length']} steps")
+    title = (
+      f"{env.name} · {pictured['actor']} · checkpoint {step} · return "
+      f"{pictured['return']:.1f} over {pictured['length']} steps"
+    )
     dt = float(env.dt)
     if args.render:
       try:
-        pictures["html"] = render_lib.save_html(args.render, env.sys, frames, dt, title,
-                                                args.viewer)
+        pictures["html"] = render_lib.save_html(
+          args.render, env.sys, frames, dt, title, args.viewer
+        )
         print(f"viewer: {pictures['html']} ({args.viewer}, {frames.num_frames} frames)")
       except Exception as e:  # a picture must not lose the results above
         picture_failed(f"--render {args.render}", e)
     if args.video:
       try:
-        pictures["video"] = render_lib.write_video(args.video, env.sys.mj_model, frames, dt,
-                                                   *video_size)
-        print(f"video: {pictures['video']['path']} ({pictures['video']['frames']} frames at "
-              f"{pictures['video']['fps']:.1f} fps)")
+        pictures["video"] = render_lib.write_video(
+          args.video, env.sys.mj_model, frames, dt, *video_size
+        )
+        print(
+          f"video: {pictures['video']['path']} ({pictures['video']['frames']} frames at "
+          f"{pictures['video']['fps']:.1f} fps)"
+        )
       except Exception as e:
         picture_failed(f"--video {args.video}", e)
   if pictures or failed_pictures:

@@ -28,8 +28,9 @@ class MetricsWriter:
     os.makedirs(run_dir, exist_ok=True)
     self.run_dir = run_dir
     if keep_until is not None:
-      _truncate(os.path.join(run_dir, "metrics.jsonl"), os.path.join(run_dir, "metrics.csv"),
-                keep_until)
+      _truncate(
+        os.path.join(run_dir, "metrics.jsonl"), os.path.join(run_dir, "metrics.csv"), keep_until
+      )
     self._jsonl = open(os.path.join(run_dir, "metrics.jsonl"), "a")
     self._csv_path = os.path.join(run_dir, "metrics.csv")
     self._csv_fields: list[str] | None = None
@@ -41,8 +42,12 @@ class MetricsWriter:
 
   def write(self, step: int, metrics: dict[str, Any]) -> None:
     row = {"env_steps": int(step), **{k: _scalar(v) for k, v in metrics.items()}}
-    self._jsonl.write(json.dumps({k: (None if isinstance(v, float) and math.isnan(v) else v)
-                                  for k, v in row.items()}) + "\n")
+    self._jsonl.write(
+      json.dumps(
+        {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()}
+      )
+      + "\n"
+    )
     self._jsonl.flush()
     if self._csv_fields is None:
       self._csv_fields = _csv_header(self._csv_path)
@@ -98,8 +103,10 @@ def _truncate(jsonl_path: str, csv_path: str, keep_until: int) -> None:
   if os.path.exists(csv_path):
     with open(csv_path, newline="") as f:
       reader = csv.DictReader(f)
-      fields, rows = reader.fieldnames, [r for r in reader
-                                         if float(r.get("env_steps") or 0) <= keep_until]
+      fields, rows = (
+        reader.fieldnames,
+        [r for r in reader if float(r.get("env_steps") or 0) <= keep_until],
+      )
     with open(csv_path, "w", newline="") as f:
       if fields:
         writer = csv.DictWriter(f, fields)

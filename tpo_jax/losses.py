@@ -17,13 +17,13 @@ from tpo_jax import networks as networks_lib
 
 
 def gae(
-    rewards: jax.Array,
-    values: jax.Array,
-    next_values: jax.Array,
-    terminated: jax.Array,
-    done: jax.Array,
-    discount: float,
-    gae_lambda: float,
+  rewards: jax.Array,
+  values: jax.Array,
+  next_values: jax.Array,
+  terminated: jax.Array,
+  done: jax.Array,
+  discount: float,
+  gae_lambda: float,
 ) -> tuple[jax.Array, jax.Array]:
   """Generalised advantage estimation over a rollout, as a reverse `lax.scan`.
 
@@ -44,14 +44,13 @@ def gae(
     advantage = delta + discount * gae_lambda * (1.0 - d) * carry
     return advantage, advantage
 
-  _, advantages = jax.lax.scan(
-      backward, jnp.zeros_like(deltas[0]), (deltas, done), reverse=True
-  )
+  _, advantages = jax.lax.scan(backward, jnp.zeros_like(deltas[0]), (deltas, done), reverse=True)
   return advantages, advantages + values
 
 
-def explained_variance(values: jax.Array, targets: jax.Array,
-                       weight: jax.Array | None = None) -> jax.Array:
+def explained_variance(
+  values: jax.Array, targets: jax.Array, weight: jax.Array | None = None
+) -> jax.Array:
   """1 - Var[target - v] / Var[target] over the samples ([...] each; `weight` 0/1 masks some).
 
   1 is a perfect critic, 0 one no better than a constant, below 0 worse. The TPO phase's search
@@ -61,12 +60,13 @@ def explained_variance(values: jax.Array, targets: jax.Array,
   n = jnp.maximum(jnp.sum(w), 1.0)
   var = lambda x: jnp.sum(w * jnp.square(x - jnp.sum(w * x) / n)) / n
   var_target = var(targets)
-  return jnp.where(var_target > 0, 1.0 - var(targets - values) / jnp.maximum(var_target, 1e-12),
-                   0.0)
+  return jnp.where(
+    var_target > 0, 1.0 - var(targets - values) / jnp.maximum(var_target, 1e-12), 0.0
+  )
 
 
 def clipped_value_error(
-    values: jax.Array, old_values: jax.Array, targets: jax.Array, clip_eps: float
+  values: jax.Array, old_values: jax.Array, targets: jax.Array, clip_eps: float
 ) -> jax.Array:
   """L^VF per sample, Eq. (5)-(6): max((V^CLIP - V^targ)^2, (V - V^targ)^2). [M] -> [M].
 
@@ -88,12 +88,12 @@ class PPOBatch:
 
 
 def ppo_loss(
-    params: networks_lib.Params,
-    networks: networks_lib.Networks,
-    batch: PPOBatch,
-    clip_eps: float,
-    value_coef: float,
-    normalize_advantages: bool = True,
+  params: networks_lib.Params,
+  networks: networks_lib.Networks,
+  batch: PPOBatch,
+  clip_eps: float,
+  value_coef: float,
+  normalize_advantages: bool = True,
 ) -> tuple[jax.Array, dict]:
   """Eq. (7): L^CLIP + c1 L^VF. L^CLIP = E[max(-τ A, -clip(τ, 1-ε, 1+ε) A)], τ = π/π_old."""
   m = batch.obs.shape[0]
@@ -111,11 +111,11 @@ def ppo_loss(
   value_loss = jnp.mean(clipped_value_error(values, batch.value, batch.target, clip_eps))
   loss = surrogate + value_coef * value_loss
   metrics = {
-      "ppo/policy_loss": surrogate,
-      "ppo/value_loss": value_loss,
-      "ppo/approx_kl": jnp.mean((ratio - 1.0) - jnp.log(ratio)),
-      "ppo/clip_fraction": jnp.mean((jnp.abs(ratio - 1.0) > clip_eps).astype(jnp.float32)),
-      "ppo/policy_std": jnp.mean(std),
+    "ppo/policy_loss": surrogate,
+    "ppo/value_loss": value_loss,
+    "ppo/approx_kl": jnp.mean((ratio - 1.0) - jnp.log(ratio)),
+    "ppo/clip_fraction": jnp.mean((jnp.abs(ratio - 1.0) > clip_eps).astype(jnp.float32)),
+    "ppo/policy_std": jnp.mean(std),
   }
   return loss, metrics
 
@@ -131,12 +131,12 @@ class TPOBatch:
 
 
 def tpo_policy_loss(
-    mean: jax.Array,
-    std: jax.Array,
-    mu_ts: jax.Array,
-    sigma_ts: jax.Array,
-    sigma_coef: float,
-    log_sigma: bool,
+  mean: jax.Array,
+  std: jax.Array,
+  mu_ts: jax.Array,
+  sigma_ts: jax.Array,
+  sigma_coef: float,
+  log_sigma: bool,
 ) -> jax.Array:
   """L^PF per sample, Eq. (8): Σ_a (μ_TS - μ_θ)^2 + c2 (σ_TS - σ_θ)^2.  [M, A] -> [M].
 
@@ -153,14 +153,14 @@ def tpo_policy_loss(
 
 
 def tpo_loss(
-    params: networks_lib.Params,
-    networks: networks_lib.Networks,
-    batch: TPOBatch,
-    clip_eps: float,
-    value_coef: float,
-    sigma_coef: float,
-    log_sigma: bool,
-    min_sigma: float = 1e-3,
+  params: networks_lib.Params,
+  networks: networks_lib.Networks,
+  batch: TPOBatch,
+  clip_eps: float,
+  value_coef: float,
+  sigma_coef: float,
+  log_sigma: bool,
+  min_sigma: float = 1e-3,
 ) -> tuple[jax.Array, dict]:
   """Eq. (9): L^PF + c3 L^VF, weighted over the valid samples of the replay buffer."""
   m = batch.obs.shape[0]
@@ -177,10 +177,10 @@ def tpo_loss(
   value_loss = jnp.sum(weight * per_value) / denom
   loss = policy_loss + value_coef * value_loss
   metrics = {
-      "tpo/policy_loss": policy_loss,
-      "tpo/value_loss": value_loss,
-      "tpo/mean_error": jnp.sum(weight * jnp.mean(jnp.abs(batch.mu - mean), -1)) / denom,
-      "tpo/policy_std": jnp.sum(weight * jnp.mean(std, -1)) / denom,
-      "tpo/sigma_ts": jnp.sum(weight * jnp.mean(sigma_ts, -1)) / denom,
+    "tpo/policy_loss": policy_loss,
+    "tpo/value_loss": value_loss,
+    "tpo/mean_error": jnp.sum(weight * jnp.mean(jnp.abs(batch.mu - mean), -1)) / denom,
+    "tpo/policy_std": jnp.sum(weight * jnp.mean(std, -1)) / denom,
+    "tpo/sigma_ts": jnp.sum(weight * jnp.mean(sigma_ts, -1)) / denom,
   }
   return loss, metrics

@@ -75,8 +75,8 @@ class Networks:
     key_policy, key_value = jax.random.split(key)
     dummy = jnp.zeros((1, self.observation_size))
     return Params(
-        policy=self.policy_module.init(key_policy, dummy),
-        value=self.value_module.init(key_value, dummy),
+      policy=self.policy_module.init(key_policy, dummy),
+      value=self.value_module.init(key_value, dummy),
     )
 
   def policy(self, params: Params, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -87,12 +87,12 @@ class Networks:
 
 
 def make_networks(
-    observation_size: int, action_size: int, hidden: Sequence[int] = (64, 64), init_std: float = 1.0
+  observation_size: int, action_size: int, hidden: Sequence[int] = (64, 64), init_std: float = 1.0
 ) -> Networks:
   return Networks(
-      policy_module=PolicyNetwork(action_size, tuple(hidden), init_std),
-      value_module=ValueNetwork(tuple(hidden)),
-      observation_size=observation_size,
+    policy_module=PolicyNetwork(action_size, tuple(hidden), init_std),
+    value_module=ValueNetwork(tuple(hidden)),
+    observation_size=observation_size,
   )
 
 

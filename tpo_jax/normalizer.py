@@ -68,7 +68,7 @@ def init_rewards(num_envs: int) -> RewardStats:
 
 
 def update_rewards(
-    stats: RewardStats, rewards: jax.Array, done: jax.Array, discount: float
+  stats: RewardStats, rewards: jax.Array, done: jax.Array, discount: float
 ) -> RewardStats:
   """Merges a rollout's rewards [T, B] (raw; `done` [T, B] 0/1 ends an episode after the step).
 

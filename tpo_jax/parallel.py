@@ -59,8 +59,9 @@ def initialize_distributed() -> None:
   num_processes = os.environ.get("JAX_NUM_PROCESSES")
   process_id = os.environ.get("JAX_PROCESS_ID")
   jax.distributed.initialize(
-      num_processes=int(num_processes) if num_processes else None,
-      process_id=int(process_id) if process_id else None)
+    num_processes=int(num_processes) if num_processes else None,
+    process_id=int(process_id) if process_id else None,
+  )
 
 
 def resolve_num_devices(config: config_lib.Config) -> int:
@@ -72,12 +73,14 @@ def resolve_num_devices(config: config_lib.Config) -> int:
   num_devices = config.num_devices or available
   if num_devices > available:
     raise config_lib.ConfigError(
-        f"num_devices {num_devices} is more than the {available} "
-        f"{jax.devices()[0].platform} device(s) available")
+      f"num_devices {num_devices} is more than the {available} "
+      f"{jax.devices()[0].platform} device(s) available"
+    )
   if jax.process_count() > 1 and num_devices != available:
     raise config_lib.ConfigError(
-        f"num_devices {num_devices}: a multi-process run uses all {available} devices of its "
-        f"{jax.process_count()} processes (set num_devices 0)")
+      f"num_devices {num_devices}: a multi-process run uses all {available} devices of its "
+      f"{jax.process_count()} processes (set num_devices 0)"
+    )
   check_divisible(config.num_envs, num_devices)
   return num_devices
 
@@ -86,9 +89,10 @@ def check_divisible(num_envs: int, num_devices: int) -> None:
   """The env batch is split evenly: B must be a multiple of D."""
   if num_envs % num_devices:
     raise config_lib.ConfigError(
-        f"num_envs {num_envs} must be divisible by the number of devices {num_devices} (each "
-        f"device plays num_envs / num_devices envs); try num_envs "
-        f"{-(-num_envs // num_devices) * num_devices} or num_devices with --num_devices")
+      f"num_envs {num_envs} must be divisible by the number of devices {num_devices} (each "
+      f"device plays num_envs / num_devices envs); try num_envs "
+      f"{-(-num_envs // num_devices) * num_devices} or num_devices with --num_devices"
+    )
 
 
 def make_mesh(num_devices: int) -> Mesh:
@@ -104,8 +108,10 @@ def _split(mesh: Mesh, tree: Any, axis: int, num_envs: int) -> Any:
 
   def one(leaf):
     if leaf.shape[axis] != num_envs:
-      raise ValueError(f"state_shardings: expected the env batch {num_envs} on axis {axis} of a "
-                       f"leaf of shape {leaf.shape}")
+      raise ValueError(
+        f"state_shardings: expected the env batch {num_envs} on axis {axis} of a "
+        f"leaf of shape {leaf.shape}"
+      )
     return NamedSharding(mesh, PartitionSpec(*([None] * axis), AXIS))
 
   return jax.tree.map(one, tree)
@@ -125,11 +131,12 @@ def state_shardings(state: Any, mesh: Mesh) -> Any:
   every = lambda tree: jax.tree.map(lambda _: replicated(mesh), tree)
   split = lambda tree, axis: _split(mesh, tree, lead + axis, num_envs)
   episodes = every(state.episodes).replace(
-      **{f: split(getattr(state.episodes, f), 0) for f in _EPISODES_BATCHED})
+    **{f: split(getattr(state.episodes, f), 0) for f in _EPISODES_BATCHED}
+  )
   replay = every(state.replay).replace(
-      **{f: split(getattr(state.replay, f), _REPLAY_ENV_AXIS) for f in _REPLAY_BATCHED})
-  return every(state).replace(
-      env_state=split(state.env_state, 0), episodes=episodes, replay=replay)
+    **{f: split(getattr(state.replay, f), _REPLAY_ENV_AXIS) for f in _REPLAY_BATCHED}
+  )
+  return every(state).replace(env_state=split(state.env_state, 0), episodes=episodes, replay=replay)
 
 
 def replicated(mesh: Mesh) -> NamedSharding:
@@ -146,8 +153,9 @@ def jit_train_step(init_fn, step_fn, key: jax.Array, mesh: Mesh):
   shardings = state_shardings(jax.eval_shape(init_fn, key), mesh)
   rep = replicated(mesh)
   init_fn = jax.jit(init_fn, in_shardings=rep, out_shardings=shardings)
-  step_fn = jax.jit(step_fn, in_shardings=(shardings, rep), out_shardings=(shardings, rep),
-                    donate_argnums=0)
+  step_fn = jax.jit(
+    step_fn, in_shardings=(shardings, rep), out_shardings=(shardings, rep), donate_argnums=0
+  )
   return init_fn, step_fn, shardings
 
 
@@ -155,5 +163,7 @@ def describe(mesh: Mesh, num_envs: int) -> str:
   """One line for the log: devices and envs per device."""
   devices = mesh.devices.ravel()
   kinds = sorted({d.device_kind for d in devices})
-  return (f"{len(devices)} device(s) ({', '.join(kinds)}; {jax.process_count()} process(es)), "
-          f"{num_envs // len(devices)} envs per device")
+  return (
+    f"{len(devices)} device(s) ({', '.join(kinds)}; {jax.process_count()} process(es)), "
+    f"{num_envs // len(devices)} envs per device"
+  )

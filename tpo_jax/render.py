@@ -39,10 +39,11 @@ GL_BACKENDS = ("egl", "osmesa")  # offscreen contexts, tried in this order when 
 VIDEO_FPS = 30  # frames are subsampled to about this rate; playback stays real time
 
 NO_GL_HELP = (
-    "on a GPU machine set MUJOCO_GL=egl (the NVIDIA driver provides EGL); on a CPU-only machine "
-    "either `apt-get install -y libegl1 libegl-mesa0` and MUJOCO_GL=egl, or "
-    "`apt-get install -y libosmesa6` and MUJOCO_GL=osmesa. The HTML viewer (--render out.html) "
-    "needs no GL.")
+  "on a GPU machine set MUJOCO_GL=egl (the NVIDIA driver provides EGL); on a CPU-only machine "
+  "either `apt-get install -y libegl1 libegl-mesa0` and MUJOCO_GL=egl, or "
+  "`apt-get install -y libosmesa6` and MUJOCO_GL=osmesa. The HTML viewer (--render out.html) "
+  "needs no GL."
+)
 
 
 class RenderError(RuntimeError):
@@ -109,9 +110,9 @@ def _camera(geoms: dict, pos: np.ndarray) -> dict:
   span = float(np.max(high - low))
   flat = (high[2] - low[2]) < 0.35 * max(high[0] - low[0], high[1] - low[1])
   return {
-      "distance": float(np.clip(2.2 * span + 0.8, 2.0, 15.0)),
-      "elevation": 1.0 if flat else 0.3,  # radians above the horizon
-      "target_height": float(0.5 * (low[2] + high[2])),
+    "distance": float(np.clip(2.2 * span + 0.8, 2.0, 15.0)),
+    "elevation": 1.0 if flat else 0.3,  # radians above the horizon
+    "target_height": float(0.5 * (low[2] + high[2])),
   }
 
 
@@ -133,20 +134,22 @@ def html(sys_: Any, frames: Frames, dt: float, title: str = "", viewer: str = "c
   scene = _rounded(json.loads(brax_json.dumps(sys_, states[:1]))["geoms"], 5)
   pos, rot = np.asarray(frames.pos, np.float64), np.asarray(frames.rot, np.float64)
   payload = {
-      "geoms": scene,
-      "frames": {"pos": np.round(pos, 4).tolist(), "rot": np.round(rot, 4).tolist()},
-      "dt": float(dt),
-      "camera": _camera(scene, pos),
+    "geoms": scene,
+    "frames": {"pos": np.round(pos, 4).tolist(), "rot": np.round(rot, 4).tolist()},
+    "dt": float(dt),
+    "camera": _camera(scene, pos),
   }
   # JSON inside <script>: only "</" could end the element early.
   data = json.dumps(payload, separators=(",", ":")).replace("</", "<\\/")
   heading = html_lib.escape(title or "episode")
-  return (_PAGE.replace("__TITLE__", heading).replace("__DATA__", data)
-          .replace("__SCRIPT__", viewer_js()))
+  return (
+    _PAGE.replace("__TITLE__", heading).replace("__DATA__", data).replace("__SCRIPT__", viewer_js())
+  )
 
 
-def save_html(path: str, sys_: Any, frames: Frames, dt: float, title: str = "",
-              viewer: str = "canvas") -> str:
+def save_html(
+  path: str, sys_: Any, frames: Frames, dt: float, title: str = "", viewer: str = "canvas"
+) -> str:
   page = html(sys_, frames, dt, title, viewer)
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
   with open(path, "w") as f:
@@ -173,8 +176,9 @@ def _gl_works(backend: str, timeout: float = 120.0) -> bool:
   if backend in GL_BACKENDS:
     env["PYOPENGL_PLATFORM"] = backend
   try:
-    done = subprocess.run([sys.executable, "-c", _GL_PROBE], env=env, capture_output=True,
-                          text=True, timeout=timeout)
+    done = subprocess.run(
+      [sys.executable, "-c", _GL_PROBE], env=env, capture_output=True, text=True, timeout=timeout
+    )
   except subprocess.TimeoutExpired:
     return False
   return done.returncode == 0 and "ok" in done.stdout
@@ -199,12 +203,13 @@ def select_gl_backend() -> str:
   """Finds an offscreen backend and sets MUJOCO_GL to it; call before mujoco is imported."""
   tried = os.environ.get("MUJOCO_GL") or " and ".join(f"MUJOCO_GL={b}" for b in GL_BACKENDS)
   if "mujoco" in sys.modules and not os.environ.get("MUJOCO_GL"):
-    raise RenderError("mujoco was imported before a GL backend was chosen; set MUJOCO_GL=egl "
-                      "or MUJOCO_GL=osmesa before starting Python")
+    raise RenderError(
+      "mujoco was imported before a GL backend was chosen; set MUJOCO_GL=egl "
+      "or MUJOCO_GL=osmesa before starting Python"
+    )
   backend = find_gl_backend()
   if backend is None:
-    raise RenderError(f"no offscreen OpenGL context found for MuJoCo (tried {tried}): "
-                      f"{NO_GL_HELP}")
+    raise RenderError(f"no offscreen OpenGL context found for MuJoCo (tried {tried}): {NO_GL_HELP}")
   os.environ["MUJOCO_GL"] = backend
   if backend in GL_BACKENDS:
     os.environ.setdefault("PYOPENGL_PLATFORM", backend)
@@ -222,8 +227,10 @@ def check_video_path(path: str) -> str:
     except ImportError:
       raise RenderError("writing .gif needs Pillow: pip install pillow") from None
   elif _mp4_writer() is None:
-    raise RenderError("writing .mp4 needs imageio with ffmpeg (pip install 'imageio[ffmpeg]') "
-                      "or an ffmpeg binary on PATH; or write a .gif")
+    raise RenderError(
+      "writing .mp4 needs imageio with ffmpeg (pip install 'imageio[ffmpeg]') "
+      "or an ffmpeg binary on PATH; or write a .gif"
+    )
   return ext
 
 
@@ -237,8 +244,9 @@ def _mp4_writer() -> str | None:
     return "ffmpeg" if shutil.which("ffmpeg") else None
 
 
-def render_frames(model: Any, frames: Frames, width: int = 640, height: int = 480,
-                  stride: int = 1) -> list[np.ndarray]:
+def render_frames(
+  model: Any, frames: Frames, width: int = 640, height: int = 480, stride: int = 1
+) -> list[np.ndarray]:
   """MuJoCo renders (RGB uint8 [height, width, 3]) of every `stride`-th frame.
 
   The camera tracks the first body below the world from the side, slightly above.
@@ -271,8 +279,9 @@ def render_frames(model: Any, frames: Frames, width: int = 640, height: int = 48
   return images
 
 
-def write_video(path: str, model: Any, frames: Frames, dt: float, width: int = 640,
-                height: int = 480) -> dict:
+def write_video(
+  path: str, model: Any, frames: Frames, dt: float, width: int = 640, height: int = 480
+) -> dict:
   """Writes a .gif (Pillow) or .mp4 (imageio-ffmpeg or ffmpeg) of `frames` in real time.
 
   Needs an offscreen GL context (see `select_gl_backend`). Returns what was written.
@@ -289,8 +298,13 @@ def write_video(path: str, model: Any, frames: Frames, dt: float, width: int = 6
 
     pictures = [Image.fromarray(image) for image in images]
     # GIF delays are in 10 ms units; the nearest one keeps playback close to real time.
-    pictures[0].save(path, save_all=True, append_images=pictures[1:], loop=0,
-                     duration=max(20, 10 * round(100.0 / fps)))
+    pictures[0].save(
+      path,
+      save_all=True,
+      append_images=pictures[1:],
+      loop=0,
+      duration=max(20, 10 * round(100.0 / fps)),
+    )
   elif _mp4_writer() == "imageio":
     import imageio.v2 as imageio
 
@@ -300,15 +314,40 @@ def write_video(path: str, model: Any, frames: Frames, dt: float, width: int = 6
         for image in images:
           writer.append_data(image)
   else:
-    command = ["ffmpeg", "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24",
-               "-s", f"{width}x{height}", "-r", f"{fps:.3f}", "-i", "-", "-pix_fmt", "yuv420p",
-               "-vcodec", "libx264", path]
+    command = [
+      "ffmpeg",
+      "-y",
+      "-loglevel",
+      "error",
+      "-f",
+      "rawvideo",
+      "-pix_fmt",
+      "rgb24",
+      "-s",
+      f"{width}x{height}",
+      "-r",
+      f"{fps:.3f}",
+      "-i",
+      "-",
+      "-pix_fmt",
+      "yuv420p",
+      "-vcodec",
+      "libx264",
+      path,
+    ]
     done = subprocess.run(command, input=np.stack(images).tobytes(), capture_output=True)
     if done.returncode != 0:
-      raise RenderError(f"ffmpeg failed writing {path}: "
-                        f"{done.stderr.decode(errors='replace').strip().splitlines()[-1:]}")
-  return {"path": os.path.abspath(path), "frames": len(images), "fps": round(fps, 3),
-          "size": [width, height], "seconds": round(len(images) / fps, 3)}
+      raise RenderError(
+        f"ffmpeg failed writing {path}: "
+        f"{done.stderr.decode(errors='replace').strip().splitlines()[-1:]}"
+      )
+  return {
+    "path": os.path.abspath(path),
+    "frames": len(images),
+    "fps": round(fps, 3),
+    "size": [width, height],
+    "seconds": round(len(images) / fps, 3),
+  }
 
 
 # ------------------------------------------------------------------------------------------------

@@ -35,11 +35,11 @@ import numpy as np
 
 from tpo_jax import config as config_lib
 from tpo_jax.stats import (
-    BOOTSTRAP_REPS,
-    bootstrap_ci,
-    pooled_iqm,
-    pooled_mean,
-    probability_of_improvement,
+  BOOTSTRAP_REPS,
+  bootstrap_ci,
+  pooled_iqm,
+  pooled_mean,
+  probability_of_improvement,
 )
 
 RETURN_KEY = "train/return"
@@ -50,17 +50,21 @@ SYMBOLS = {"switch_ratio": "ρ", "num_actions": "K", "num_simulations": "S"}
 # Table 3 of the paper (Gym v2, 4M steps, 5 seeds), as printed:
 # env: (min PPO, min TPO, min Δ, avg PPO, avg TPO, avg Δ, max PPO, max TPO, max Δ).
 PAPER_TABLE3 = {
-    "ant": (1722.75, 4455.57, 2732.81, 1873.85, 4777.06, 2903.21, 2022.08, 5011.08, 2989.0),
-    "halfcheetah": (1658.70, 1788.77, 130.06, 2530.81, 3949.05, 1418.24, 5049.07, 6734.45,
-                    1685.38),
-    "hopper": (1744.24, 2205.47, 461.22, 1937.82, 3196.14, 1258.32, 2051.89, 3613.36, 1561.47),
-    "humanoid": (4269.44, 5391.43, 1121.99, 4439.58, 5460.93, 1021.35, 4609.72, 5530.43,
-                 920.71),
-    "swimmer": (109.91, 119.48, 9.57, 113.74, 120.81, 7.07, 116.74, 122.39, 5.65),
-    "walker2d": (3605.27, 3788.83, 183.56, 3942.57, 4092.21, 149.63, 4155.37, 4667.64, 512.27),
+  "ant": (1722.75, 4455.57, 2732.81, 1873.85, 4777.06, 2903.21, 2022.08, 5011.08, 2989.0),
+  "halfcheetah": (1658.70, 1788.77, 130.06, 2530.81, 3949.05, 1418.24, 5049.07, 6734.45, 1685.38),
+  "hopper": (1744.24, 2205.47, 461.22, 1937.82, 3196.14, 1258.32, 2051.89, 3613.36, 1561.47),
+  "humanoid": (4269.44, 5391.43, 1121.99, 4439.58, 5460.93, 1021.35, 4609.72, 5530.43, 920.71),
+  "swimmer": (109.91, 119.48, 9.57, 113.74, 120.81, 7.07, 116.74, 122.39, 5.65),
+  "walker2d": (3605.27, 3788.83, 183.56, 3942.57, 4092.21, 149.63, 4155.37, 4667.64, 512.27),
 }
-PAPER_NAMES = {"ant": "Ant-v2", "halfcheetah": "HalfCheetah-v2", "hopper": "Hopper-v2",
-               "humanoid": "Humanoid-v2", "swimmer": "Swimmer-v2", "walker2d": "Walker2d-v2"}
+PAPER_NAMES = {
+  "ant": "Ant-v2",
+  "halfcheetah": "HalfCheetah-v2",
+  "hopper": "Hopper-v2",
+  "humanoid": "Humanoid-v2",
+  "swimmer": "Swimmer-v2",
+  "walker2d": "Walker2d-v2",
+}
 PAPER_PPO_AVG = {env: row[3] for env, row in PAPER_TABLE3.items()}
 
 
@@ -142,27 +146,42 @@ def load_results(results_dir: str) -> list[Result]:
       ppo_rows = _rows(os.path.join(root, "ppo", "metrics.jsonl"))
       tpo_rows = [r for r in ppo_rows if r["env_steps"] <= switch]
       tpo_rows += _rows(os.path.join(root, "tpo", "metrics.jsonl"))
-      sources = {"ppo": (ppo_rows, os.path.join(root, "ppo")),
-                 "tpo": (tpo_rows, os.path.join(root, "tpo"))}
+      sources = {
+        "ppo": (ppo_rows, os.path.join(root, "ppo")),
+        "tpo": (tpo_rows, os.path.join(root, "tpo")),
+      }
     else:
       sources = {mode: (_rows(os.path.join(root, "metrics.jsonl")), root)}
     seeds = record["seeds"]
     # A vmapped run has per-seed curves only if train.py logged `train/return/seed<i>`.
-    per_seed = len(seeds) > 1 and any(f"{RETURN_KEY}/seed0" in r for rows, _ in
-                                      sources.values() for r in rows)
+    per_seed = len(seeds) > 1 and any(
+      f"{RETURN_KEY}/seed0" in r for rows, _ in sources.values() for r in rows
+    )
     if len(seeds) == 1 or per_seed:
-      keys = [(str(s), RETURN_KEY if len(seeds) == 1 else f"{RETURN_KEY}/seed{i}")
-              for i, s in enumerate(seeds)]
+      keys = [
+        (str(s), RETURN_KEY if len(seeds) == 1 else f"{RETURN_KEY}/seed{i}")
+        for i, s in enumerate(seeds)
+      ]
     else:
       keys = [(f"{seeds[0]}-{seeds[-1]} (mean of {len(seeds)})", RETURN_KEY)]
     for seed, key in keys:
       curves = {a: _curve(rows, key) for a, (rows, _) in sources.items() if rows}
-      finals = {a: _final(os.path.join(d, "final_metrics.json"), key)
-                for a, (_, d) in sources.items()}
-      results.append(Result(env=record["env"], label=os.path.basename(os.path.dirname(root)),
-                            point=record["point"], seed=seed, mode=mode, config=config,
-                            device=record.get("device", "?"), curves=curves,
-                            finals={a: v for a, v in finals.items() if v is not None}))
+      finals = {
+        a: _final(os.path.join(d, "final_metrics.json"), key) for a, (_, d) in sources.items()
+      }
+      results.append(
+        Result(
+          env=record["env"],
+          label=os.path.basename(os.path.dirname(root)),
+          point=record["point"],
+          seed=seed,
+          mode=mode,
+          config=config,
+          device=record.get("device", "?"),
+          curves=curves,
+          finals={a: v for a, v in finals.items() if v is not None},
+        )
+      )
   if not results:
     raise ReportError(f"no runs under {results_dir} (no run.json found)")
   return results
@@ -192,8 +211,9 @@ def _sort_points(results_dir: str, results: list[Result]) -> None:
     for k, v in r.point.items():
       values = list(axes.get(k, []))
       number = isinstance(v, int | float) and not isinstance(v, bool)
-      out.append((values.index(v) if v in values else len(values),
-                  (0, v, "") if number else (1, 0, str(v))))
+      out.append(
+        (values.index(v) if v in values else len(values), (0, v, "") if number else (1, 0, str(v)))
+      )
     return tuple(out)
 
   results.sort(key=key)
@@ -229,10 +249,12 @@ def _footer(results: list[Result]) -> str:
     values = sorted({getattr(x, field) for x in configs})
     return f"{symbol}={values[0]}" if len(values) == 1 else f"{symbol} varied"
 
-  return (f"device: {', '.join(sorted({r.device for r in results}))} | preset {c.preset} | "
-          f"batch {c.num_envs} envs x {c.unroll_length} steps | "
-          f"{setting('K', 'num_actions')} {setting('S', 'num_simulations')} "
-          f"{setting('ρ', 'switch_ratio')} | {c.total_steps:,} steps per seed")
+  return (
+    f"device: {', '.join(sorted({r.device for r in results}))} | preset {c.preset} | "
+    f"batch {c.num_envs} envs x {c.unroll_length} steps | "
+    f"{setting('K', 'num_actions')} {setting('S', 'num_simulations')} "
+    f"{setting('ρ', 'switch_ratio')} | {c.total_steps:,} steps per seed"
+  )
 
 
 def _panels(num: int):
@@ -262,7 +284,7 @@ def _finish(plt, fig, axes, title, footer, path):
     ax.set_xlabel("env steps")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-  for ax in axes[::min(3, len(axes))]:  # the first column
+  for ax in axes[:: min(3, len(axes))]:  # the first column
     ax.set_ylabel("average return (last 100 episodes)")
   fig.suptitle(title)
   footer = textwrap.fill(footer, int(fig.get_figwidth() * 15))
@@ -282,8 +304,13 @@ def plot_curves(results: list[Result], envs: list[str], title: str, path: str) -
       if curves:
         _band(ax, curves, color, algo.upper())
     if runs and runs[0].mode != "ppo":
-      ax.axvline(runs[0].switch_steps, color="0.3", linestyle="--", linewidth=1,
-                 label=f"switch ρ={runs[0].config.switch_ratio:g}")
+      ax.axvline(
+        runs[0].switch_steps,
+        color="0.3",
+        linestyle="--",
+        linewidth=1,
+        label=f"switch ρ={runs[0].config.switch_ratio:g}",
+      )
     ax.set_title(env)
   _finish(plt, fig, axes, title, _footer(results), path)
 
@@ -347,16 +374,20 @@ def table3(results: list[Result], envs: list[str]) -> tuple[list[str], list[dict
         continue
       finals = {a: _finals(group, a) for a in algos}
       counts = {a: len(v) for a, v in finals.items()}
-      cells = [env, "ours" if len(labels) == 1 else _pretty(group[0].point),
-               "/".join(str(counts[a]) for a in algos) if len(set(counts.values())) > 1
-               else str(counts[algos[0]])]
+      cells = [
+        env,
+        "ours" if len(labels) == 1 else _pretty(group[0].point),
+        "/".join(str(counts[a]) for a in algos)
+        if len(set(counts.values())) > 1
+        else str(counts[algos[0]]),
+      ]
       row = {"env": env, "point": group[0].point, "seeds": counts}
       for stat, fn in (("min", np.min), ("avg", np.mean), ("max", np.max)):
         values = {a: float(fn(v)) if len(v) else None for a, v in finals.items()}
         cells += [_fmt(values[a]) for a in algos]
         row.update({f"{stat}_{a}": values[a] for a in algos})
         if both:
-          delta = (None if None in values.values() else values["tpo"] - values["ppo"])
+          delta = None if None in values.values() else values["tpo"] - values["ppo"]
           cells.append(_fmt(delta, signed=True))
           row[f"{stat}_delta"] = delta
       lines.append("| " + " | ".join(cells) + " |")
@@ -365,7 +396,7 @@ def table3(results: list[Result], envs: list[str]) -> tuple[list[str], list[dict
       paper = PAPER_TABLE3[env]
       cells = [env, f"paper ({PAPER_NAMES[env]})", "5"]
       for s in range(3):
-        mn = dict(zip(("ppo", "tpo", "delta"), paper[3 * s:3 * s + 3], strict=True))
+        mn = dict(zip(("ppo", "tpo", "delta"), paper[3 * s : 3 * s + 3], strict=True))
         cells += [_fmt(mn[a]) for a in algos] + ([_fmt(mn["delta"], signed=True)] if both else [])
       lines.append("| " + " | ".join(cells) + " |")
   return lines, rows
@@ -378,8 +409,11 @@ def aggregates(results: list[Result], envs: list[str]) -> tuple[list[str], dict]
   out: dict = {"per_env": [], "across_envs": []}
 
   def ci(values, statistic):
-    return "–" if not values or min(map(len, values)) == 0 else "{:.2f} [{:.2f}, {:.2f}]".format(
-        *bootstrap_ci(values, statistic))
+    return (
+      "–"
+      if not values or min(map(len, values)) == 0
+      else "{:.2f} [{:.2f}, {:.2f}]".format(*bootstrap_ci(values, statistic))
+    )
 
   one = len(labels) == 1  # no Run column for a sweep without axes
   head = ["Env"] + ([] if one else ["Run"]) + [f"{a.upper()} IQM [95% CI]" for a in algos]
@@ -396,9 +430,17 @@ def aggregates(results: list[Result], envs: list[str]) -> tuple[list[str], dict]
       if len(algos) == 2:
         cells.append(ci([finals["tpo"], finals["ppo"]], probability_of_improvement))
       lines.append("| " + " | ".join(cells) + " |")
-      out["per_env"].append({"env": env, "point": group[0].point, **{
-          a: dict(zip(("iqm", "low", "high"), bootstrap_ci([finals[a]], pooled_iqm),
-                      strict=True)) for a in algos if len(finals[a])}})
+      out["per_env"].append(
+        {
+          "env": env,
+          "point": group[0].point,
+          **{
+            a: dict(zip(("iqm", "low", "high"), bootstrap_ci([finals[a]], pooled_iqm), strict=True))
+            for a in algos
+            if len(finals[a])
+          },
+        }
+      )
   # Across envs: scores normalised per env by the paper's PPO average (ours where the paper has
   # no number), so that one IQM pools envs of very different scales.
   references = {}
@@ -412,25 +454,39 @@ def aggregates(results: list[Result], envs: list[str]) -> tuple[list[str], dict]
   if len(pooled) < 2:
     return lines, out
   refs = "; ".join(f"{e}: {references[e][1]} {references[e][0]:.2f}" for e in pooled)
-  lines += ["", f"Across envs ({', '.join(pooled)}): final returns divided by each env's "
-            f"reference ({refs}), pooled; CIs resample seeds within each env.", ""]
-  head = ([] if one else ["Run"]) + [f"{a.upper()} {s} [95% CI]" for a in algos
-                                     for s in ("IQM", "mean")]
+  lines += [
+    "",
+    f"Across envs ({', '.join(pooled)}): final returns divided by each env's "
+    f"reference ({refs}), pooled; CIs resample seeds within each env.",
+    "",
+  ]
+  head = ([] if one else ["Run"]) + [
+    f"{a.upper()} {s} [95% CI]" for a in algos for s in ("IQM", "mean")
+  ]
   head += ["P(TPO > PPO) [95% CI]"] if len(algos) == 2 else []
   lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
   for label in labels:
     group = [r for r in results if r.label == label and r.env in references]
-    scores = {a: [_finals([r for r in group if r.env == e], a) / references[e][0]
-                  for e in pooled] for a in algos}
+    scores = {
+      a: [_finals([r for r in group if r.env == e], a) / references[e][0] for e in pooled]
+      for a in algos
+    }
     cells = [] if one else [_pretty(group[0].point)]
     for a in algos:
       cells += [ci(scores[a], pooled_iqm), ci(scores[a], pooled_mean)]
     if len(algos) == 2:
       cells.append(ci(scores["tpo"] + scores["ppo"], probability_of_improvement))
     lines.append("| " + " | ".join(cells) + " |")
-    out["across_envs"].append({"point": group[0].point, **{
-        a: dict(zip(("iqm", "low", "high"), bootstrap_ci(scores[a], pooled_iqm), strict=True))
-        for a in algos if min(map(len, scores[a])) > 0}})
+    out["across_envs"].append(
+      {
+        "point": group[0].point,
+        **{
+          a: dict(zip(("iqm", "low", "high"), bootstrap_ci(scores[a], pooled_iqm), strict=True))
+          for a in algos
+          if min(map(len, scores[a])) > 0
+        },
+      }
+    )
   return lines, out
 
 
@@ -470,17 +526,33 @@ def write_report(results_dir: str) -> list[str]:
   table_lines, table_rows = table3(results, envs)
   agg_lines, agg = aggregates(results, envs)
   both = all(any(a in r.finals for r in results) for a in ALGOS)
-  doc = [f"# {name}: final return (Table 3 layout)", "",
-         f"Final `{RETURN_KEY}` (mean return of the last 100 training episodes) of each seed; "
-         "min, avg and max over the finished seeds" + ("; Δ = TPO − PPO of each column" if both
-                                                       else "") + ". Paper rows: Table 3 (Gym v2, "
-         "4M steps, ρ = 0.5, K = S = 32, 5 seeds), copied for comparison; the envs here are MJX "
-         "ports.", "", f"Settings: {_footer(results)}.", "",
-         *table_lines, "", "## Aggregate statistics", "",
-         "IQM: the mean of the middle 50% of seeds' final returns (Agarwal et al., 2021). 95% "
-         f"CIs: percentile stratified bootstrap, {BOOTSTRAP_REPS} resamples of the seeds."
-         + (" P(TPO > PPO): the chance that a TPO seed beats a PPO seed (ties count half)."
-            if both else ""), "", *agg_lines, ""]
+  doc = [
+    f"# {name}: final return (Table 3 layout)",
+    "",
+    f"Final `{RETURN_KEY}` (mean return of the last 100 training episodes) of each seed; "
+    "min, avg and max over the finished seeds"
+    + ("; Δ = TPO − PPO of each column" if both else "")
+    + ". Paper rows: Table 3 (Gym v2, "
+    "4M steps, ρ = 0.5, K = S = 32, 5 seeds), copied for comparison; the envs here are MJX "
+    "ports.",
+    "",
+    f"Settings: {_footer(results)}.",
+    "",
+    *table_lines,
+    "",
+    "## Aggregate statistics",
+    "",
+    "IQM: the mean of the middle 50% of seeds' final returns (Agarwal et al., 2021). 95% "
+    f"CIs: percentile stratified bootstrap, {BOOTSTRAP_REPS} resamples of the seeds."
+    + (
+      " P(TPO > PPO): the chance that a TPO seed beats a PPO seed (ties count half)."
+      if both
+      else ""
+    ),
+    "",
+    *agg_lines,
+    "",
+  ]
   path = os.path.join(out, table_name(results))
   with open(path, "w") as f:
     f.write("\n".join(doc))

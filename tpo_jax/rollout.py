@@ -57,11 +57,11 @@ class EpisodeStats:
 
 def init_episode_stats(num_envs: int) -> EpisodeStats:
   return EpisodeStats(
-      running_return=jnp.zeros((num_envs,), jnp.float32),
-      running_length=jnp.zeros((num_envs,), jnp.int32),
-      recent_returns=jnp.zeros((RECENT_EPISODES,), jnp.float32),
-      recent_lengths=jnp.zeros((RECENT_EPISODES,), jnp.float32),
-      num_finished=jnp.zeros((), jnp.int32),
+    running_return=jnp.zeros((num_envs,), jnp.float32),
+    running_length=jnp.zeros((num_envs,), jnp.int32),
+    recent_returns=jnp.zeros((RECENT_EPISODES,), jnp.float32),
+    recent_lengths=jnp.zeros((RECENT_EPISODES,), jnp.float32),
+    num_finished=jnp.zeros((), jnp.int32),
   )
 
 
@@ -74,11 +74,11 @@ def _record_episodes(stats: EpisodeStats, reward, done) -> EpisodeStats:
   order = jnp.cumsum(finished.astype(jnp.int32)) - 1
   slot = jnp.where(finished, (stats.num_finished + order) % RECENT_EPISODES, RECENT_EPISODES)
   return EpisodeStats(
-      running_return=jnp.where(finished, 0.0, ret),
-      running_length=jnp.where(finished, 0, length),
-      recent_returns=stats.recent_returns.at[slot].set(ret, mode="drop"),
-      recent_lengths=stats.recent_lengths.at[slot].set(length.astype(jnp.float32), mode="drop"),
-      num_finished=stats.num_finished + jnp.sum(finished.astype(jnp.int32)),
+    running_return=jnp.where(finished, 0.0, ret),
+    running_length=jnp.where(finished, 0, length),
+    recent_returns=stats.recent_returns.at[slot].set(ret, mode="drop"),
+    recent_lengths=stats.recent_lengths.at[slot].set(length.astype(jnp.float32), mode="drop"),
+    num_finished=stats.num_finished + jnp.sum(finished.astype(jnp.int32)),
   )
 
 
@@ -90,9 +90,9 @@ def episode_metrics(stats: EpisodeStats) -> dict:
   mean_return = jnp.where(count > 0, jnp.sum(stats.recent_returns * mask) / denom, jnp.nan)
   mean_length = jnp.where(count > 0, jnp.sum(stats.recent_lengths * mask) / denom, jnp.nan)
   return {
-      "train/return": mean_return,
-      "train/episode_length": mean_length,
-      "train/episodes": stats.num_finished,
+    "train/return": mean_return,
+    "train/episode_length": mean_length,
+    "train/episodes": stats.num_finished,
   }
 
 
@@ -109,14 +109,14 @@ ValueFn = Callable[[jax.Array], jax.Array]
 
 
 def rollout(
-    env: envs_lib.Env,
-    act_fn: ActFn,
-    value_fn: ValueFn,
-    obs_stats: normalizer.RunningStats,
-    env_state: envs_lib.EnvState,
-    episodes: EpisodeStats,
-    key: jax.Array,
-    unroll_length: int,
+  env: envs_lib.Env,
+  act_fn: ActFn,
+  value_fn: ValueFn,
+  obs_stats: normalizer.RunningStats,
+  env_state: envs_lib.EnvState,
+  episodes: EpisodeStats,
+  key: jax.Array,
+  unroll_length: int,
 ) -> tuple[envs_lib.EnvState, EpisodeStats, Transition, dict]:
   """Plays `unroll_length` batched steps.
 
@@ -144,25 +144,26 @@ def rollout(
     raw_next_obs = jnp.where(ok[:, None], stepped.obs, state.obs)
     next_obs = normalizer.normalize(obs_stats, raw_next_obs)
     transition = Transition(
-        obs=obs,
-        raw_obs=state.obs,
-        action=action,
-        reward=reward,
-        terminated=terminated,
-        done=done,
-        next_obs=next_obs,
-        raw_next_obs=raw_next_obs,
-        value=value_fn(obs),
-        next_value=value_fn(next_obs),
-        extras=extras,
+      obs=obs,
+      raw_obs=state.obs,
+      action=action,
+      reward=reward,
+      terminated=terminated,
+      done=done,
+      next_obs=next_obs,
+      raw_next_obs=raw_next_obs,
+      value=value_fn(obs),
+      next_value=value_fn(next_obs),
+      extras=extras,
     )
     next_state = _where_done(done, reset_pool, stepped)
     episodes = _record_episodes(episodes, reward, done)
     return (next_state, episodes, nonfinite + jnp.sum(~ok)), transition
 
   (env_state, episodes, nonfinite), transitions = jax.lax.scan(
-      one_step, (env_state, episodes, jnp.zeros((), jnp.int32)),
-      jax.random.split(key_steps, unroll_length),
+    one_step,
+    (env_state, episodes, jnp.zeros((), jnp.int32)),
+    jax.random.split(key_steps, unroll_length),
   )
   chex.assert_shape([transitions.reward, transitions.done], (unroll_length, num_envs))
   return env_state, episodes, transitions, {"rollout/nonfinite_resets": nonfinite}
@@ -172,11 +173,11 @@ EpisodeActFn = Callable[[jax.Array, envs_lib.EnvState], jax.Array]  # (key, stat
 
 
 def run_episodes(
-    env: envs_lib.Env,
-    act_fn: EpisodeActFn,
-    key: jax.Array,
-    num_envs: int,
-    frame_fn: Callable[[envs_lib.EnvState], Any] | None = None,
+  env: envs_lib.Env,
+  act_fn: EpisodeActFn,
+  key: jax.Array,
+  num_envs: int,
+  frame_fn: Callable[[envs_lib.EnvState], Any] | None = None,
 ):
   """Plays one episode in each of `num_envs` fresh envs, until all have ended or hit the limit.
 
@@ -201,7 +202,8 @@ def run_episodes(
   if frame_fn is not None:
     first = frame_fn(jax.tree.map(lambda x: x[0], state))
     frames = jax.tree.map(
-        lambda x: jnp.zeros((horizon + 1,) + x.shape, x.dtype).at[0].set(x), first)
+      lambda x: jnp.zeros((horizon + 1,) + x.shape, x.dtype).at[0].set(x), first
+    )
 
   def running(carry):
     t, _, _, _, alive, _ = carry
@@ -228,11 +230,11 @@ def run_episodes(
 
 
 def evaluate(
-    env: envs_lib.Env,
-    act_fn: ActFn,
-    obs_stats: normalizer.RunningStats,
-    key: jax.Array,
-    num_envs: int,
+  env: envs_lib.Env,
+  act_fn: ActFn,
+  obs_stats: normalizer.RunningStats,
+  key: jax.Array,
+  num_envs: int,
 ) -> dict:
   """Return of one full episode per env (`run_episodes`), as training's metrics.
 
@@ -245,7 +247,7 @@ def evaluate(
 
   total, length, _ = run_episodes(env, act, key, num_envs)
   return {
-      "eval/return": jnp.mean(total),
-      "eval/return_std": jnp.std(total),
-      "eval/episode_length": jnp.mean(length),
+    "eval/return": jnp.mean(total),
+    "eval/return_std": jnp.std(total),
+    "eval/episode_length": jnp.mean(length),
   }

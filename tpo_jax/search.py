@@ -81,9 +81,9 @@ def _gather(tree_of_arrays, *indices):
 def _write_block(buffer, block, start):
   """Writes block [B, P, ...] into buffer [B, N, ...] at nodes start..start+P-1."""
   return jax.tree.map(
-      lambda x, y: jax.lax.dynamic_update_slice_in_dim(x, y.astype(x.dtype), start, axis=1),
-      buffer,
-      block,
+    lambda x, y: jax.lax.dynamic_update_slice_in_dim(x, y.astype(x.dtype), start, axis=1),
+    buffer,
+    block,
   )
 
 
@@ -231,13 +231,17 @@ def variant(config: SearchConfig) -> Variant:
   """The functions `config` selects, bound once."""
   keep = config.stores_children
   expansions = {
-      "all": (functools.partial(_root_all, keep_children=keep),
-              functools.partial(_leaf_all, keep_children=keep), tree_lib.EAGER),
-      "lazy": (_root_lazy, _leaf_lazy, tree_lib.LAZY),
+    "all": (
+      functools.partial(_root_all, keep_children=keep),
+      functools.partial(_leaf_all, keep_children=keep),
+      tree_lib.EAGER,
+    ),
+    "lazy": (_root_lazy, _leaf_lazy, tree_lib.LAZY),
   }
   root, leaf, edges = expansions[config.expand]
-  return Variant(PRIOR_FNS[config.prior], root, leaf, edges,
-                 tree_lib.Q_TRANSFORM_FNS[config.q_transform])
+  return Variant(
+    PRIOR_FNS[config.prior], root, leaf, edges, tree_lib.Q_TRANSFORM_FNS[config.q_transform]
+  )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -247,15 +251,17 @@ def variant(config: SearchConfig) -> Variant:
 def _select_round(tree: Tree, config: SearchConfig, v: Variant):
   """For one tree: P leaf edges, each selected with the previous ones pending. [P] each."""
   transform = v.q_transform(tree, v.edges)  # the tree's Q statistics, once per round
-  select = functools.partial(tree_lib.select, c_puct=config.c_puct, edges=v.edges,
-                             q_transform=lambda *_: transform)
+  select = functools.partial(
+    tree_lib.select, c_puct=config.c_puct, edges=v.edges, q_transform=lambda *_: transform
+  )
   if config.parallel_simulations == 1:
     node, action, collision, _ = select(tree)
     return node[None], action[None], collision[None]
 
   def body(pending, _):
-    node, action, collision, pending = select(tree, pending=pending,
-                                              virtual_loss=config.virtual_loss)
+    node, action, collision, pending = select(
+      tree, pending=pending, virtual_loss=config.virtual_loss
+    )
     return pending, (node, action, collision)
 
   pending = jnp.zeros(tree.children_index.shape, jnp.int32)
@@ -270,12 +276,13 @@ def _simulate(fns: Fns, gaussian, config: SearchConfig, v: Variant, rnd, tree: T
   """
   first = 1 + rnd * config.parallel_simulations
   noise = jnp.moveaxis(
-      jax.lax.dynamic_slice_in_dim(gaussian, first, config.parallel_simulations), 0, 1
+    jax.lax.dynamic_slice_in_dim(gaussian, first, config.parallel_simulations), 0, 1
   )  # [B, P, K, A]
   node, action, collision = jax.vmap(functools.partial(_select_round, config=config, v=v))(tree)
   valid = ~collision  # [B, P]
   tree, expansion, leaf_value, create, new_states = v.expand_leaf(
-      fns, tree, node, action, valid, noise)
+    fns, tree, node, action, valid, noise
+  )
   # Slots of simulations that create no node get states too; nothing ever reads them.
   tree = tree.replace(states=_write_block(tree.states, new_states, first))
   tree = tree_lib.add_nodes(tree, first, node, action, leaf_value, expansion, create)
@@ -305,13 +312,14 @@ def _init_tree(fns: Fns, root: EnvState, gaussian, key, config: SearchConfig, v:
   no_parent = jnp.full((batch_size, 1), Tree.NO_PARENT, jnp.int32)
   raw_value = fns.value(root.obs)[:, None]  # [B, 1]
   tree = tree_lib.add_nodes(
-      tree, Tree.ROOT_INDEX, no_parent, no_parent * 0, raw_value, expansion, no_parent < 0
+    tree, Tree.ROOT_INDEX, no_parent, no_parent * 0, raw_value, expansion, no_parent < 0
   )
   return tree, eta
 
 
-def _decide(tree: Tree, root_time: jax.Array, key: jax.Array, config: SearchConfig,
-            v: Variant | None = None):
+def _decide(
+  tree: Tree, root_time: jax.Array, key: jax.Array, config: SearchConfig, v: Variant | None = None
+):
   """The played child: most visits, ties broken by Q + U; sampled while the temperature says so.
 
   threshold: sample k with probability N_k / N while the episode's time is < tau, else argmax.
@@ -341,12 +349,12 @@ def _decide(tree: Tree, root_time: jax.Array, key: jax.Array, config: SearchConf
 
 
 def search(
-    policy_fn: PolicyFn,
-    value_fn: ValueFn,
-    step_fn: StepFn,
-    root: EnvState,
-    key: jax.Array,
-    config: SearchConfig,
+  policy_fn: PolicyFn,
+  value_fn: ValueFn,
+  step_fn: StepFn,
+  root: EnvState,
+  key: jax.Array,
+  config: SearchConfig,
 ) -> SearchOutput:
   """Runs one search per env of the batch `root` ([B] leaves) and picks an action for each.
 
@@ -382,18 +390,18 @@ def search(
     std = policy_fn(root.obs)[1]
   actions = tree.children_actions[:, Tree.ROOT_INDEX]  # [B, K, A]
   output = SearchOutput(
-      action=_gather(actions, index),
-      action_index=index.astype(jnp.int32),
-      mean=mean,
-      std=std,
-      root_value=jnp.sum(weights * q, axis=-1),
-      raw_value=tree.node_raw_values[:, Tree.ROOT_INDEX],
-      visits=visits,
-      children_actions=actions,
-      children_q=q,
-      priors=tree.children_priors[:, Tree.ROOT_INDEX],
-      dirichlet_noise=noise,
-      tree=tree,
+    action=_gather(actions, index),
+    action_index=index.astype(jnp.int32),
+    mean=mean,
+    std=std,
+    root_value=jnp.sum(weights * q, axis=-1),
+    raw_value=tree.node_raw_values[:, Tree.ROOT_INDEX],
+    visits=visits,
+    children_actions=actions,
+    children_q=q,
+    priors=tree.children_priors[:, Tree.ROOT_INDEX],
+    dirichlet_noise=noise,
+    tree=tree,
   )
   chex.assert_shape(output.mean, root.obs.shape[:1] + actions.shape[-1:])
   return output
@@ -409,11 +417,11 @@ def make_search_fn(env: Env, networks: networks_lib.Networks, config: SearchConf
   """
 
   def search_fn(
-      params: networks_lib.Params,
-      obs_stats: normalizer.RunningStats,
-      root: EnvState,
-      key: jax.Array,
-      reward_scale: jax.Array | float = 1.0,
+    params: networks_lib.Params,
+    obs_stats: normalizer.RunningStats,
+    root: EnvState,
+    key: jax.Array,
+    reward_scale: jax.Array | float = 1.0,
   ) -> SearchOutput:
     def policy_fn(obs):
       return networks.policy(params, normalizer.normalize(obs_stats, obs))

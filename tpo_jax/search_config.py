@@ -56,25 +56,28 @@ class SearchConfig:
     check(self.num_actions >= 1, f"num_actions (K) must be >= 1, got {self.num_actions}")
     check(p >= 1 and s % p == 0, f"parallel_simulations {p} must divide num_simulations {s}")
     check(self.c_puct >= 0, f"c_puct must be >= 0, got {self.c_puct}")
-    check(self.dirichlet_alpha > 0,
-          f"dirichlet_alpha must be positive, got {self.dirichlet_alpha}")
-    check(0 <= self.dirichlet_weight <= 1,
-          f"dirichlet_weight must be in [0, 1], got {self.dirichlet_weight}")
+    check(self.dirichlet_alpha > 0, f"dirichlet_alpha must be positive, got {self.dirichlet_alpha}")
+    check(
+      0 <= self.dirichlet_weight <= 1,
+      f"dirichlet_weight must be in [0, 1], got {self.dirichlet_weight}",
+    )
     check(0 <= self.discount <= 1, f"discount must be in [0, 1], got {self.discount}")
     check(self.virtual_loss >= 0, f"virtual_loss must be >= 0, got {self.virtual_loss}")
     for name, valid in (
-        ("temperature_mode", TEMPERATURE_MODES),
-        ("state_storage", STORAGES),
-        ("prior", PRIORS),
-        ("expand", EXPANDS),
-        ("q_transform", Q_TRANSFORMS),
-        ("sigma_target", SIGMA_TARGETS),
+      ("temperature_mode", TEMPERATURE_MODES),
+      ("state_storage", STORAGES),
+      ("prior", PRIORS),
+      ("expand", EXPANDS),
+      ("q_transform", Q_TRANSFORMS),
+      ("sigma_target", SIGMA_TARGETS),
     ):
       value = getattr(self, name)
       check(value in valid, f"{name} must be one of {', '.join(valid)}, got {value!r}")
     if self.temperature_mode == "softmax":
-      check(self.temperature > 0,
-            f"temperature must be > 0 with temperature_mode softmax, got {self.temperature}")
+      check(
+        self.temperature > 0,
+        f"temperature must be > 0 with temperature_mode softmax, got {self.temperature}",
+      )
     else:
       check(self.temperature >= 0, f"temperature must be >= 0, got {self.temperature}")
 

@@ -19,8 +19,13 @@ def iqm(scores: np.ndarray, axis: int = -1) -> np.ndarray:
   return np.take(x, np.arange(cut, n - cut), axis=axis).mean(axis=axis)
 
 
-def bootstrap_ci(groups: list[np.ndarray], statistic, reps: int = BOOTSTRAP_REPS, seed: int = 0,
-                 level: float = 0.95) -> tuple[float, float, float]:
+def bootstrap_ci(
+  groups: list[np.ndarray],
+  statistic,
+  reps: int = BOOTSTRAP_REPS,
+  seed: int = 0,
+  level: float = 0.95,
+) -> tuple[float, float, float]:
   """(point, low, high): a percentile CI from a stratified bootstrap.
 
   Each group (one env's seeds; for a comparison, one algorithm's) is resampled with replacement
@@ -46,7 +51,9 @@ def pooled_mean(samples: list[np.ndarray]) -> np.ndarray:
 def probability_of_improvement(samples: list[np.ndarray]) -> np.ndarray:
   """P(X > Y) (ties count half), averaged over envs; samples are [x_env1.., y_env1..]."""
   half = len(samples) // 2
-  per_env = [(x[:, :, None] > y[:, None, :]).mean((1, 2))
-             + 0.5 * (x[:, :, None] == y[:, None, :]).mean((1, 2))
-             for x, y in zip(samples[:half], samples[half:], strict=True)]
+  per_env = [
+    (x[:, :, None] > y[:, None, :]).mean((1, 2))
+    + 0.5 * (x[:, :, None] == y[:, None, :]).mean((1, 2))
+    for x, y in zip(samples[:half], samples[half:], strict=True)
+  ]
   return np.mean(per_env, axis=0)

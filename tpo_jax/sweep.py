@@ -45,23 +45,49 @@ from tpo_jax import report as report_lib
 from tpo_jax import train as train_lib
 from tpo_jax.search_config import SearchConfig
 
-SPEC_KEYS = ("name", "description", "envs", "seeds", "preset", "mode", "overrides", "axes",
-             "vmap_seeds")
+SPEC_KEYS = (
+  "name",
+  "description",
+  "envs",
+  "seeds",
+  "preset",
+  "mode",
+  "overrides",
+  "axes",
+  "vmap_seeds",
+)
 # Fields the sweep itself sets, or that only the spec's own keys may set.
-_RESERVED = {"env": "envs", "seed": "seeds", "num_seeds": "vmap_seeds", "preset": "preset",
-             "run_dir": "--out"}
+_RESERVED = {
+  "env": "envs",
+  "seed": "seeds",
+  "num_seeds": "vmap_seeds",
+  "preset": "preset",
+  "run_dir": "--out",
+}
 # Fields that only act in the TPO phase: an axis over one of them in mode ppo does nothing. The
 # search's come from SearchConfig (discount acts in PPO too).
-TPO_FIELDS = ("switch_ratio", "sigma_coef", "log_sigma_loss", "replay_iterations",
-              "tpo_learning_rate") + tuple(
-                  name for name in SearchConfig.field_names() if name != "discount")
+TPO_FIELDS = (
+  "switch_ratio",
+  "sigma_coef",
+  "log_sigma_loss",
+  "replay_iterations",
+  "tpo_learning_rate",
+) + tuple(name for name in SearchConfig.field_names() if name != "discount")
 
 # Wall-clock of one batched MJX env step on one H100, in ms, for --dry-run's estimate. MJX's
 # batched step is launch-bound: about the same for 1 or a few thousand envs, so a search step of
 # B x K states costs what a rollout step of B does (see config.PRESETS). point is pure JAX: ~0.
-MS_PER_BATCHED_STEP = {"ant": 57.0, "humanoid": 110.0, "halfcheetah": 60.0, "hopper": 60.0,
-                       "swimmer": 60.0, "walker2d": 60.0, "point": 0.1, "pendulum": 0.1,
-                       "mountaincar": 0.1}
+MS_PER_BATCHED_STEP = {
+  "ant": 57.0,
+  "humanoid": 110.0,
+  "halfcheetah": 60.0,
+  "hopper": 60.0,
+  "swimmer": 60.0,
+  "walker2d": 60.0,
+  "point": 0.1,
+  "pendulum": 0.1,
+  "mountaincar": 0.1,
+}
 ESTIMATE_DEVICE = "one H100"
 
 # --small: the smoke preset's sizes override the spec's own, so any spec runs on CPU in minutes.
@@ -144,8 +170,7 @@ def _seed_list(value: Any, source: str) -> tuple[int, ...]:
     return tuple(seeds)
   if isinstance(value, int) and not isinstance(value, bool):
     return tuple(range(value))
-  if isinstance(value, list) and all(isinstance(s, int) and not isinstance(s, bool)
-                                     for s in value):
+  if isinstance(value, list) and all(isinstance(s, int) and not isinstance(s, bool) for s in value):
     return tuple(value)
   _fail(f"seeds in {source} must be a count or a list of integers, got {value!r}")
 
@@ -178,18 +203,30 @@ def parse_spec(data: Any, source: str = "spec") -> Spec:
   vmap_seeds = data.get("vmap_seeds", False)
   if not isinstance(vmap_seeds, bool):
     _fail(f"vmap_seeds in {source} must be true or false, got {vmap_seeds!r}")
-  return Spec(name=name, envs=tuple(envs), seeds=_seed_list(data["seeds"], source),
-              preset=data.get("preset", "paper"), mode=data.get("mode", "pair"),
-              overrides=dict(overrides), axes={k: tuple(v) for k, v in axes.items()},
-              vmap_seeds=vmap_seeds, description=data.get("description", ""))
+  return Spec(
+    name=name,
+    envs=tuple(envs),
+    seeds=_seed_list(data["seeds"], source),
+    preset=data.get("preset", "paper"),
+    mode=data.get("mode", "pair"),
+    overrides=dict(overrides),
+    axes={k: tuple(v) for k, v in axes.items()},
+    vmap_seeds=vmap_seeds,
+    description=data.get("description", ""),
+  )
 
 
 def load_spec(path: str) -> Spec:
   return parse_spec(config_lib.load_file(path), f"spec {path}")
 
 
-def apply_cli(spec: Spec, envs: str | None = None, seeds: str | None = None,
-              sets: list[str] = (), small: bool = False) -> Spec:
+def apply_cli(
+  spec: Spec,
+  envs: str | None = None,
+  seeds: str | None = None,
+  sets: list[str] = (),
+  small: bool = False,
+) -> Spec:
   """The spec with --envs, --seeds, --small and --set field=value (an axis -> that value alone;
   `preset`, `mode` and `vmap_seeds` set the spec's own keys)."""
   changes: dict[str, Any] = {"small": small}
@@ -265,8 +302,13 @@ def plan(spec: Spec, out: str) -> list[Run]:
   for env in spec.envs:
     for values in itertools.product(*spec.axes.values()):
       for seeds in seed_groups:
-        overrides = {**spec.overrides, **small, **dict(zip(spec.axes, values, strict=True)),
-                     "seed": seeds[0], "num_seeds": len(seeds)}
+        overrides = {
+          **spec.overrides,
+          **small,
+          **dict(zip(spec.axes, values, strict=True)),
+          "seed": seeds[0],
+          "num_seeds": len(seeds),
+        }
         try:
           config = config_lib.make(env, preset, overrides)
         except config_lib.ConfigError as e:
@@ -300,14 +342,22 @@ def _check_record(run: Run) -> None:
     old, new = {"mode": saved.get("mode")}, {"mode": run.mode}
   if changed:
     k = changed[0]
-    _fail(f"{run.run_dir} holds a different run ({k}: {old.get(k)!r} there, {new.get(k)!r} "
-          f"now); pass another --out or remove that folder")
+    _fail(
+      f"{run.run_dir} holds a different run ({k}: {old.get(k)!r} there, {new.get(k)!r} "
+      f"now); pass another --out or remove that folder"
+    )
 
 
 def _write_record(run: Run, spec_name: str) -> None:
-  record = {"spec": spec_name, "env": run.env, "seeds": list(run.seeds),
-            "point": dict(run.point), "mode": run.mode, "config": run.config.to_dict(),
-            "device": jax.devices()[0].device_kind}
+  record = {
+    "spec": spec_name,
+    "env": run.env,
+    "seeds": list(run.seeds),
+    "point": dict(run.point),
+    "mode": run.mode,
+    "config": run.config.to_dict(),
+    "device": jax.devices()[0].device_kind,
+  }
   with open(_record_path(run), "w") as f:
     json.dump(record, f, indent=2)
 
@@ -329,13 +379,20 @@ def estimate(config: config_lib.Config, mode: str) -> Cost:
   search_per_decision, calls_per_decision = search.env_steps(), search.env_calls
   steps_per_it = config.horizon * config.num_seeds
   evals = config.num_evals * (2 if mode == "pair" else 1)  # pair: at most, in both branches
-  batched = (ppo_its * config.unroll_length + tpo_its * config.unroll_length *
-             (1 + calls_per_decision) + evals * config.episode_length)
+  batched = (
+    ppo_its * config.unroll_length
+    + tpo_its * config.unroll_length * (1 + calls_per_decision)
+    + evals * config.episode_length
+  )
   ms = MS_PER_BATCHED_STEP.get(config.env, 60.0)
-  return Cost(ppo_iterations=ppo_its, tpo_iterations=tpo_its,
-              env_steps=(ppo_its + tpo_its) * steps_per_it,
-              search_steps=tpo_its * steps_per_it * search_per_decision,
-              batched_steps=batched, seconds=batched * ms / 1000.0)
+  return Cost(
+    ppo_iterations=ppo_its,
+    tpo_iterations=tpo_its,
+    env_steps=(ppo_its + tpo_its) * steps_per_it,
+    search_steps=tpo_its * steps_per_it * search_per_decision,
+    batched_steps=batched,
+    seconds=batched * ms / 1000.0,
+  )
 
 
 def _si(x: float) -> str:
@@ -413,8 +470,7 @@ def execute(run: Run, spec_name: str, progress: bool = False) -> str:
   else:
     _drop_stale_logs(run.run_dir)
     phases = ("ppo",) if run.mode == "ppo" else ("ppo", "tpo")
-    train_lib.train(run.config, run.run_dir, phases, resume=status == "resume",
-                    progress=progress)
+    train_lib.train(run.config, run.run_dir, phases, resume=status == "resume", progress=progress)
   return "resumed" if status == "resume" else "ran"
 
 
@@ -422,9 +478,12 @@ def print_plan(spec: Spec, runs: list[Run], out: str, file=None) -> None:
   """One line per run (status, what, cost) and the total of what is left to run."""
   file = file or sys.stdout
   points = math.prod(len(v) for v in spec.axes.values())
-  print(f"plan {spec.name}: mode {spec.mode}, preset {runs[0].config.preset}, "
-        f"{len(spec.envs)} envs x {points} grid points x {len(spec.seeds)} seeds"
-        f"{' (vmapped)' if spec.vmap_seeds else ''} = {len(runs)} runs -> {out}", file=file)
+  print(
+    f"plan {spec.name}: mode {spec.mode}, preset {runs[0].config.preset}, "
+    f"{len(spec.envs)} envs x {points} grid points x {len(spec.seeds)} seeds"
+    f"{' (vmapped)' if spec.vmap_seeds else ''} = {len(runs)} runs -> {out}",
+    file=file,
+  )
   rows, left, counts = [], [], {"done": 0, "resume": 0, "new": 0}
   for run in runs:
     status, cost = run_status(run), estimate(run.config, run.mode)
@@ -432,26 +491,40 @@ def print_plan(spec: Spec, runs: list[Run], out: str, file=None) -> None:
     if status != "done":
       left.append(cost)
     seeds = ",".join(map(str, run.seeds))
-    rows.append((status, run.env, run.label, f"seed {seeds}",
-                 f"PPO {cost.ppo_iterations} + TPO {cost.tpo_iterations} it",
-                 f"{_si(cost.env_steps)} steps + {_si(cost.search_steps)} search",
-                 f"~{_duration(cost.seconds)}", os.path.relpath(run.run_dir)))
+    rows.append(
+      (
+        status,
+        run.env,
+        run.label,
+        f"seed {seeds}",
+        f"PPO {cost.ppo_iterations} + TPO {cost.tpo_iterations} it",
+        f"{_si(cost.env_steps)} steps + {_si(cost.search_steps)} search",
+        f"~{_duration(cost.seconds)}",
+        os.path.relpath(run.run_dir),
+      )
+    )
   widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]) - 1)]
   for r in rows:
-    print("  " + "  ".join(c.ljust(w) for c, w in zip(r, widths, strict=False)) + "  " + r[-1],
-          file=file)
+    print(
+      "  " + "  ".join(c.ljust(w) for c, w in zip(r, widths, strict=False)) + "  " + r[-1],
+      file=file,
+    )
   ms = ", ".join(f"{e} {MS_PER_BATCHED_STEP.get(e, 60.0):g}" for e in spec.envs)
-  print(f"total: {len(runs)} runs ({counts['done']} done, {counts['resume']} to resume, "
-        f"{counts['new']} new); left to run (resumed ones in full): "
-        f"{_si(sum(c.env_steps for c in left))} env steps + "
-        f"{_si(sum(c.search_steps for c in left))} search steps, "
-        f"{_si(sum(c.batched_steps for c in left))} batched env calls, "
-        f"~{_duration(sum(c.seconds for c in left))} on {ESTIMATE_DEVICE}, one run at a time "
-        f"(ms per batched env step: {ms}; SGD and compiles not counted)", file=file)
+  print(
+    f"total: {len(runs)} runs ({counts['done']} done, {counts['resume']} to resume, "
+    f"{counts['new']} new); left to run (resumed ones in full): "
+    f"{_si(sum(c.env_steps for c in left))} env steps + "
+    f"{_si(sum(c.search_steps for c in left))} search steps, "
+    f"{_si(sum(c.batched_steps for c in left))} batched env calls, "
+    f"~{_duration(sum(c.seconds for c in left))} on {ESTIMATE_DEVICE}, one run at a time "
+    f"(ms per batched env step: {ms}; SGD and compiles not counted)",
+    file=file,
+  )
 
 
-def run_sweep(spec: Spec, out: str, dry_run: bool = False, progress: bool = False,
-              report: bool = True) -> list[tuple[Run, str]]:
+def run_sweep(
+  spec: Spec, out: str, dry_run: bool = False, progress: bool = False, report: bool = True
+) -> list[tuple[Run, str]]:
   """Validates and plans the whole grid, then runs what is not finished, in order.
 
   Returns (run, outcome) pairs: outcome 'skipped', 'resumed', 'ran', 'planned' (dry run) or
@@ -472,14 +545,19 @@ def run_sweep(spec: Spec, out: str, dry_run: bool = False, progress: bool = Fals
       outcome = execute(run, spec.name, progress)
     except (train_lib.TrainError, checkpoint_lib.CheckpointError) as e:
       outcome = f"failed: {e}"
-    print(f"{head}: {outcome}" + ("" if outcome == "skipped" else
-                                  f" ({_duration(time.time() - start)})"), flush=True)
+    print(
+      f"{head}: {outcome}"
+      + ("" if outcome == "skipped" else f" ({_duration(time.time() - start)})"),
+      flush=True,
+    )
     results.append((run, outcome))
   failed = [r for r, o in results if o.startswith("failed")]
   if report:
     report_lib.write_report(out)
-  print(f"sweep {spec.name}: {len(results) - len(failed)} of {len(results)} runs finished"
-        + (f"; {len(failed)} failed (rerun to retry them)" if failed else ""))
+  print(
+    f"sweep {spec.name}: {len(results) - len(failed)} of {len(results)} runs finished"
+    + (f"; {len(failed)} failed (rerun to retry them)" if failed else "")
+  )
   return results
 
 
@@ -500,10 +578,18 @@ def build_parser() -> argparse.ArgumentParser:
   r.add_argument("--dry-run", action="store_true", help="print the plan and its cost only")
   r.add_argument("--envs", default=None, help="comma-separated envs, replacing the spec's")
   r.add_argument("--seeds", default=None, help="e.g. 0,1,2 or 0-4, replacing the spec's")
-  r.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                 help="override a config field (an axis: that value only); repeatable")
-  r.add_argument("--no-progress", action="store_true",
-                 help="no progress bar per run (default: one when stdout is a terminal)")
+  r.add_argument(
+    "--set",
+    action="append",
+    default=[],
+    metavar="FIELD=VALUE",
+    help="override a config field (an axis: that value only); repeatable",
+  )
+  r.add_argument(
+    "--no-progress",
+    action="store_true",
+    help="no progress bar per run (default: one when stdout is a terminal)",
+  )
   r.add_argument("--no-report", action="store_true", help="skip the report at the end")
   g = sub.add_parser("report", help="figures and tables from saved results, nothing rerun")
   g.add_argument("results", nargs="+", help="results folders of sweeps")
@@ -519,20 +605,24 @@ def main(argv: list[str] | None = None) -> int:
         report_lib.write_report(results)
       return 0
     spec = apply_cli(load_spec(args.spec), args.envs, args.seeds, args.set, args.small)
-    out = args.out or os.path.join("experiments", "results",
-                                   spec.name + ("-small" if spec.small else ""))
+    out = args.out or os.path.join(
+      "experiments", "results", spec.name + ("-small" if spec.small else "")
+    )
     if not args.dry_run:
       cli.enable_compilation_cache()
       cli.silence_import_noise(import_mujoco=any(e in envs_lib.MJX_ENVS for e in spec.envs))
     progress = sys.stdout.isatty() and not args.no_progress
-    results = run_sweep(spec, out, dry_run=args.dry_run, progress=progress,
-                        report=not args.no_report)
+    results = run_sweep(
+      spec, out, dry_run=args.dry_run, progress=progress, report=not args.no_report
+    )
   except (config_lib.ConfigError, report_lib.ReportError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
   except KeyboardInterrupt:
-    print("interrupted: the current run saved a checkpoint; rerun the same command to resume",
-          file=sys.stderr)
+    print(
+      "interrupted: the current run saved a checkpoint; rerun the same command to resume",
+      file=sys.stderr,
+    )
     return 130
   return 1 if any(o.startswith("failed") for _, o in results) else 0
 

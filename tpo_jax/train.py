@@ -74,32 +74,56 @@ A resumed run takes every setting from its own config.json; only these may chang
 
 
 def build_parser() -> argparse.ArgumentParser:
-  p = cli.Parser(prog="python -m tpo_jax.train",
-                 usage="%(prog)s [--env ENV] [--preset PRESET] [--mode MODE] [--name NAME] "
-                       "[--resume] [--FIELD VALUE ...]",
-                 description="Trains PPO, then TPO (tree search policy optimisation), on one "
-                             "task. Every config field is a flag.",
-                 formatter_class=argparse.RawDescriptionHelpFormatter,
-                 epilog=_EPILOG.format(presets=cli.presets_text(), resumable=", ".join(RESUMABLE)))
-  p.add_argument("--env", default=None, metavar="ENV",
-                 help=f"the task: {', '.join(envs.ALL_ENVS)} (default ant)")
-  p.add_argument("--preset", default=None, metavar="PRESET",
-                 help=f"base settings: {', '.join(config_lib.PRESETS)} (default paper; below)")
-  p.add_argument("--mode", default=None, metavar="MODE",
-                 help=f"{', '.join(MODES)} (default pair; below)")
-  p.add_argument("--name", default=None,
-                 help="run folder under run_dir: letters, digits and . _ - = + "
-                      "(default <env>-<preset>-s<seed>-<time>)")
-  p.add_argument("--resume", action="store_true",
-                 help="continue the run --name from its newest intact checkpoint, with its own "
-                      "saved settings")
-  p.add_argument("--restore", default=None, metavar="CHECKPOINT",
-                 help="start from another run's checkpoint (e.g. a PPO one; modes tpo and ppo)")
-  p.add_argument("--config", default=None, metavar="FILE.json",
-                 help="JSON object of config fields; flags on the command line override it")
+  p = cli.Parser(
+    prog="python -m tpo_jax.train",
+    usage="%(prog)s [--env ENV] [--preset PRESET] [--mode MODE] [--name NAME] "
+    "[--resume] [--FIELD VALUE ...]",
+    description="Trains PPO, then TPO (tree search policy optimisation), on one "
+    "task. Every config field is a flag.",
+    formatter_class=argparse.RawDescriptionHelpFormatter,
+    epilog=_EPILOG.format(presets=cli.presets_text(), resumable=", ".join(RESUMABLE)),
+  )
+  p.add_argument(
+    "--env", default=None, metavar="ENV", help=f"the task: {', '.join(envs.ALL_ENVS)} (default ant)"
+  )
+  p.add_argument(
+    "--preset",
+    default=None,
+    metavar="PRESET",
+    help=f"base settings: {', '.join(config_lib.PRESETS)} (default paper; below)",
+  )
+  p.add_argument(
+    "--mode", default=None, metavar="MODE", help=f"{', '.join(MODES)} (default pair; below)"
+  )
+  p.add_argument(
+    "--name",
+    default=None,
+    help="run folder under run_dir: letters, digits and . _ - = + "
+    "(default <env>-<preset>-s<seed>-<time>)",
+  )
+  p.add_argument(
+    "--resume",
+    action="store_true",
+    help="continue the run --name from its newest intact checkpoint, with its own saved settings",
+  )
+  p.add_argument(
+    "--restore",
+    default=None,
+    metavar="CHECKPOINT",
+    help="start from another run's checkpoint (e.g. a PPO one; modes tpo and ppo)",
+  )
+  p.add_argument(
+    "--config",
+    default=None,
+    metavar="FILE.json",
+    help="JSON object of config fields; flags on the command line override it",
+  )
   p.add_argument("--no-progress", action="store_true", help="no progress bar")
-  p.add_argument("--distributed", action="store_true",
-                 help="multi-host: join the other processes first (docs/multi_gpu.md)")
+  p.add_argument(
+    "--distributed",
+    action="store_true",
+    help="multi-host: join the other processes first (docs/multi_gpu.md)",
+  )
   cli.add_config_flags(p, skip=("env", "preset"))
   return p
 
@@ -110,8 +134,10 @@ def _explicit(args: argparse.Namespace) -> dict:
   for flag in ("env", "preset"):
     given, in_file = getattr(args, flag), overrides.get(flag)
     if given is not None and in_file is not None and given != in_file:
-      raise config_lib.ConfigError(f"--config {args.config} sets {flag} {in_file!r} and the "
-                                   f"command line --{flag} {given!r}; give it once")
+      raise config_lib.ConfigError(
+        f"--config {args.config} sets {flag} {in_file!r} and the "
+        f"command line --{flag} {given!r}; give it once"
+      )
   for field in dataclasses.fields(config_lib.Config):
     value = getattr(args, field.name, None)
     if value is not None:
@@ -144,8 +170,9 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, config_lib.Config]:
   preset = overrides.pop("preset", None) or "paper"
   args.mode = args.mode or "pair"
   if args.mode == "pair" and args.restore:
-    raise config_lib.ConfigError("--restore is for --mode tpo or ppo; pair mode makes its own "
-                                 "checkpoint")
+    raise config_lib.ConfigError(
+      "--restore is for --mode tpo or ppo; pair mode makes its own checkpoint"
+    )
   return args, config_lib.make(env, preset, overrides)
 
 
@@ -153,8 +180,9 @@ def check_name(name: str) -> None:
   """A run name is one folder under run_dir: never a path, never outside it."""
   if not _NAME.match(name) or name in (".", ".."):
     raise config_lib.ConfigError(
-        f"--name {name!r}: use letters, digits and . _ - = + only, starting with a letter or "
-        f"digit (one folder under run_dir; no '/', no '..')")
+      f"--name {name!r}: use letters, digits and . _ - = + only, starting with a letter or "
+      f"digit (one folder under run_dir; no '/', no '..')"
+    )
 
 
 def read_record(run_dir: str) -> dict:
@@ -171,8 +199,9 @@ def read_record(run_dir: str) -> dict:
     mode = None
   if not os.path.isfile(path):
     why = "does not exist" if not os.path.isdir(run_dir) else "holds no config.json"
-    raise TrainError(f"--resume: run directory {run_dir} {why}; nothing to resume (start it "
-                     f"without --resume)")
+    raise TrainError(
+      f"--resume: run directory {run_dir} {why}; nothing to resume (start it without --resume)"
+    )
   try:
     with open(path) as f:
       record = json.load(f)
@@ -182,19 +211,23 @@ def read_record(run_dir: str) -> dict:
     raise TrainError(f"--resume: {path} is not a run's config")
   if mode is None:
     mode = record.get("mode") or {("ppo",): "ppo", ("ppo", "tpo"): "tpo"}.get(
-        tuple(record.get("phases") or ()), "pair")
+      tuple(record.get("phases") or ()), "pair"
+    )
   return {**record, "mode": mode}
 
 
 def _progress(run_dir: str) -> int:
   """The newest complete checkpoint iteration of a run, over its branches (0: none)."""
-  steps = [checkpoint_lib.latest_complete(os.path.join(run_dir, *sub, "checkpoints"))
-           for sub in ((), ("ppo",), ("tpo",))]
+  steps = [
+    checkpoint_lib.latest_complete(os.path.join(run_dir, *sub, "checkpoints"))
+    for sub in ((), ("ppo",), ("tpo",))
+  ]
   return max([s for s in steps if s is not None], default=0)
 
 
-def resume_config(args: argparse.Namespace, overrides: dict) -> tuple[config_lib.Config, dict,
-                                                                      dict]:
+def resume_config(
+  args: argparse.Namespace, overrides: dict
+) -> tuple[config_lib.Config, dict, dict]:
   """(config, record, changes) of the run to resume, from its config.json and the flags.
 
   A flag that would change a setting outside RESUMABLE is refused (one line); so are env, preset
@@ -211,34 +244,47 @@ def resume_config(args: argparse.Namespace, overrides: dict) -> tuple[config_lib
     saved = config_lib.from_dict({k: v for k, v in record.items() if k in fields})
   except config_lib.ConfigError as e:
     raise TrainError(f"--resume: {run_dir}/config.json is not usable: {e}") from None
-  conflicts = [f"mode ({record['mode']} there, {args.mode} here)"] if (
-      args.mode is not None and args.mode != record["mode"]) else []
+  conflicts = (
+    [f"mode ({record['mode']} there, {args.mode} here)"]
+    if (args.mode is not None and args.mode != record["mode"])
+    else []
+  )
   # Where the run is found now is no setting of it (a moved or copied run keeps its own folder).
   overrides = {**overrides, "run_dir": root}
   try:
     config = config_lib.with_overrides(saved, overrides, "the command line")
   except config_lib.ConfigError as e:
     raise config_lib.ConfigError(f"--resume: {e}") from None
-  changes = {f: (getattr(saved, f), getattr(config, f)) for f in sorted(fields)
-             if f != "run_dir" and getattr(saved, f) != getattr(config, f)}
-  conflicts += [f"{f} ({old!r} there, {new!r} here)" for f, (old, new) in changes.items()
-                if f not in RESUMABLE]
+  changes = {
+    f: (getattr(saved, f), getattr(config, f))
+    for f in sorted(fields)
+    if f != "run_dir" and getattr(saved, f) != getattr(config, f)
+  }
+  conflicts += [
+    f"{f} ({old!r} there, {new!r} here)" for f, (old, new) in changes.items() if f not in RESUMABLE
+  ]
   if conflicts:
     raise config_lib.ConfigError(
-        f"--resume takes every setting from {run_dir}/config.json, and these flags differ: "
-        f"{', '.join(conflicts)}; drop them (only {', '.join(RESUMABLE)} may change on resume), "
-        f"or start a new run under another --name")
+      f"--resume takes every setting from {run_dir}/config.json, and these flags differ: "
+      f"{', '.join(conflicts)}; drop them (only {', '.join(RESUMABLE)} may change on resume), "
+      f"or start a new run under another --name"
+    )
   done = _progress(run_dir)
   if config.num_iterations < done:
     raise config_lib.ConfigError(
-        f"--resume: total_steps {config.total_steps} is {config.num_iterations} iterations, but "
-        f"the run has a checkpoint at iteration {done} already")
-  if (record["mode"] != "ppo" and config.switch_iteration != saved.switch_iteration
-      and done >= min(config.switch_iteration, saved.switch_iteration)):
+      f"--resume: total_steps {config.total_steps} is {config.num_iterations} iterations, but "
+      f"the run has a checkpoint at iteration {done} already"
+    )
+  if (
+    record["mode"] != "ppo"
+    and config.switch_iteration != saved.switch_iteration
+    and done >= min(config.switch_iteration, saved.switch_iteration)
+  ):
     raise config_lib.ConfigError(
-        f"--resume: total_steps {config.total_steps} moves the switch point from iteration "
-        f"{saved.switch_iteration} to {config.switch_iteration}, and the run is past it "
-        f"(iteration {done}); keep total_steps, or start a new run")
+      f"--resume: total_steps {config.total_steps} moves the switch point from iteration "
+      f"{saved.switch_iteration} to {config.switch_iteration}, and the run is past it "
+      f"(iteration {done}); keep total_steps, or start a new run"
+    )
   return config, record, changes
 
 
@@ -259,14 +305,17 @@ def run_dir_for(config: config_lib.Config, name: str | None) -> str:
   return os.path.abspath(os.path.join(config.run_dir, name))
 
 
-def prepare_run_dir(config: config_lib.Config, name: str | None, resume: bool,
-                    create: bool = True) -> str:
+def prepare_run_dir(
+  config: config_lib.Config, name: str | None, resume: bool, create: bool = True
+) -> str:
   """The run directory; an existing one is reused only with --resume. Created when `create`."""
   run_dir = run_dir_for(config, name)
   exists = os.path.isdir(run_dir) and os.listdir(run_dir)
   if exists and not resume:
-    raise TrainError(f"run directory {run_dir} already exists; continue it with --resume: "
-                     f"{resume_command(run_dir)}; or pick another --name")
+    raise TrainError(
+      f"run directory {run_dir} already exists; continue it with --resume: "
+      f"{resume_command(run_dir)}; or pick another --name"
+    )
   if resume and not exists:
     raise TrainError(f"--resume: run directory {run_dir} does not exist")
   if create:
@@ -292,8 +341,9 @@ def _is_primary() -> bool:
   return jax.process_index() == 0
 
 
-def prepare_shared_run_dir(config: config_lib.Config, name: str | None, resume: bool,
-                           create: bool = True) -> str:
+def prepare_shared_run_dir(
+  config: config_lib.Config, name: str | None, resume: bool, create: bool = True
+) -> str:
   """`prepare_run_dir` for a run of one or several processes sharing one run directory.
 
   Process 0 checks and makes the directory; the others accept it once process 0 has, and fail
@@ -303,8 +353,9 @@ def prepare_shared_run_dir(config: config_lib.Config, name: str | None, resume: 
   if jax.process_count() == 1:
     return prepare_run_dir(config, name, resume, create)
   if name is None:
-    raise config_lib.ConfigError("a multi-process run needs --name: every process must name the "
-                                 "same run directory")
+    raise config_lib.ConfigError(
+      "a multi-process run needs --name: every process must name the same run directory"
+    )
   refused = None
   if jax.process_index() == 0:
     try:
@@ -335,9 +386,14 @@ class _NoMetrics:
 
 
 def _expected_meta(config, env) -> dict:
-  return {"env": config.env, "observation_size": env.observation_size,
-          "action_size": env.action_size, "hidden_sizes": list(config.hidden_sizes),
-          "num_envs": config.num_envs, "num_seeds": config.num_seeds}
+  return {
+    "env": config.env,
+    "observation_size": env.observation_size,
+    "action_size": env.action_size,
+    "hidden_sizes": list(config.hidden_sizes),
+    "num_envs": config.num_envs,
+    "num_seeds": config.num_seeds,
+  }
 
 
 def _host_row(metrics: dict, seeds: int) -> dict:
@@ -363,8 +419,9 @@ def _resume_source(ckpt_dir: str, restore: str | None) -> str | None:
   step, damaged = checkpoint_lib.newest_intact(ckpt_dir)
   if damaged and step is None:
     raise TrainError(
-        f"--resume: every checkpoint in {ckpt_dir} is corrupt ({damaged[0][1]}); nothing was "
-        f"changed; to start this run again from the beginning, move {ckpt_dir} away and resume")
+      f"--resume: every checkpoint in {ckpt_dir} is corrupt ({damaged[0][1]}); nothing was "
+      f"changed; to start this run again from the beginning, move {ckpt_dir} away and resume"
+    )
   for bad, why in damaged:
     where = checkpoint_lib.set_aside(ckpt_dir, bad)
     print(f"resume: {why}; moved it to {where}; falling back to checkpoint {step}", flush=True)
@@ -373,8 +430,11 @@ def _resume_source(ckpt_dir: str, restore: str | None) -> str | None:
   if restore:
     print(f"resume: no checkpoint in {ckpt_dir} yet; starting again from {restore}", flush=True)
     return restore
-  print(f"resume: no checkpoint in {ckpt_dir} yet; starting the run from the beginning with its "
-        f"saved config", flush=True)
+  print(
+    f"resume: no checkpoint in {ckpt_dir} yet; starting the run from the beginning with its "
+    f"saved config",
+    flush=True,
+  )
   return None
 
 
@@ -384,9 +444,16 @@ def _postfix(phase: str, env_steps: int, sps: float | None, ret: float) -> str:
   return f"{phase} steps={env_steps:,} sps={speed} return={ret:.1f}"
 
 
-def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"),
-          restore: str | None = None, resume: bool = False, progress: bool = True,
-          keep_steps: tuple[int, ...] = (), record: dict | None = None) -> dict:
+def train(
+  config: config_lib.Config,
+  run_dir: str,
+  phases=("ppo", "tpo"),
+  restore: str | None = None,
+  resume: bool = False,
+  progress: bool = True,
+  keep_steps: tuple[int, ...] = (),
+  record: dict | None = None,
+) -> dict:
   """Trains from scratch, from `restore`, or (resume) from the run's own latest checkpoint.
 
   With `resume`, the newest intact checkpoint of the run is used (damaged newer ones are set
@@ -474,8 +541,11 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"),
     if interrupted["flag"]:  # a second Ctrl-C stops now, without the save
       raise KeyboardInterrupt
     interrupted["flag"] = True
-    print("\nstopping after this iteration's checkpoint (Ctrl-C again to stop now)",
-          file=sys.stderr, flush=True)
+    print(
+      "\nstopping after this iteration's checkpoint (Ctrl-C again to stop now)",
+      file=sys.stderr,
+      flush=True,
+    )
 
   old_handler = signal.signal(signal.SIGINT, on_sigint)
   final_path = os.path.join(run_dir, "final_metrics.json")
@@ -498,16 +568,23 @@ def train(config: config_lib.Config, run_dir: str, phases=("ppo", "tpo"),
       row["train/sps"] = sps
       row["train/iteration"] = it + 1
       row["train/iteration_seconds"] = seconds
-      if not all(math.isfinite(row.get(k, 0.0)) for k in row if k.startswith(("ppo/", "tpo/",
-                                                                               "sgd/"))):
-        bad = [k for k in row if k.startswith(("ppo/", "tpo/", "sgd/"))
-               and not math.isfinite(row[k])]
+      if not all(
+        math.isfinite(row.get(k, 0.0)) for k in row if k.startswith(("ppo/", "tpo/", "sgd/"))
+      ):
+        bad = [
+          k for k in row if k.startswith(("ppo/", "tpo/", "sgd/")) and not math.isfinite(row[k])
+        ]
         good = checkpoint_lib.latest_complete(ckpt_dir)
-        kept = (f"the last good checkpoint, iteration {good}, is kept in {ckpt_dir}"
-                if good is not None else "no checkpoint was saved before it")
-        raise NonFiniteError(f"non-finite {', '.join(bad)} at iteration {it + 1}; {kept}; a "
-                             f"resume would repeat it: start a new run (another --name) with "
-                             f"other settings, e.g. a lower learning_rate")
+        kept = (
+          f"the last good checkpoint, iteration {good}, is kept in {ckpt_dir}"
+          if good is not None
+          else "no checkpoint was saved before it"
+        )
+        raise NonFiniteError(
+          f"non-finite {', '.join(bad)} at iteration {it + 1}; {kept}; a "
+          f"resume would repeat it: start a new run (another --name) with "
+          f"other settings, e.g. a lower learning_rate"
+        )
       if it + 1 in eval_at:
         row.update(_host_row(jax.device_get(evaluate(state)), seeds))
       writer.write(env_steps, row)
@@ -539,22 +616,32 @@ def run_pair(config, run_dir, progress=True) -> dict:
   ppo_dir, tpo_dir = os.path.join(run_dir, "ppo"), os.path.join(run_dir, "tpo")
   switch = config.switch_iteration
   ppo_done = os.path.exists(os.path.join(ppo_dir, "final_metrics.json")) and (
-      checkpoint_lib.latest_complete(os.path.join(ppo_dir, "checkpoints")) == config.num_iterations)
+    checkpoint_lib.latest_complete(os.path.join(ppo_dir, "checkpoints")) == config.num_iterations
+  )
   if ppo_done:
     print(f"PPO branch already complete in {ppo_dir}")
     ppo = json.load(open(os.path.join(ppo_dir, "final_metrics.json")))
   else:
     resume_ppo = checkpoint_lib.latest_complete(os.path.join(ppo_dir, "checkpoints")) is not None
-    print(f"PPO branch: {config.num_iterations} iterations -> {ppo_dir}"
-          + (" (resuming)" if resume_ppo else ""))
-    ppo = train(config, ppo_dir, ("ppo",), resume=resume_ppo, progress=progress,
-                keep_steps=(switch,))
+    print(
+      f"PPO branch: {config.num_iterations} iterations -> {ppo_dir}"
+      + (" (resuming)" if resume_ppo else "")
+    )
+    ppo = train(
+      config, ppo_dir, ("ppo",), resume=resume_ppo, progress=progress, keep_steps=(switch,)
+    )
   resume_tpo = checkpoint_lib.latest_complete(os.path.join(tpo_dir, "checkpoints")) is not None
   source = os.path.join(ppo_dir, "checkpoints", str(switch))
   origin = "resuming its own checkpoint" if resume_tpo else f"from {source}"
   print(f"TPO branch: {origin}, iterations {switch}..{config.num_iterations} -> {tpo_dir}")
-  tpo = train(config, tpo_dir, ("tpo",), restore=None if resume_tpo else source,
-              resume=resume_tpo, progress=progress)
+  tpo = train(
+    config,
+    tpo_dir,
+    ("tpo",),
+    restore=None if resume_tpo else source,
+    resume=resume_tpo,
+    progress=progress,
+  )
   summary = {"ppo": ppo, "tpo": tpo, "switch_iteration": switch}
   if _is_primary():
     with open(os.path.join(run_dir, "summary.json"), "w") as f:
@@ -580,11 +667,16 @@ def _next_steps(run_dir: str, mode: str) -> str:
   rel = os.path.relpath(run_dir)
   rel = run_dir if rel.startswith("..") else rel
   agent = os.path.join(rel, "tpo") if mode == "pair" else rel
-  files = "ppo/ tpo/ summary.json" if mode == "pair" else (
-      "config.json metrics.csv metrics.jsonl tb/ checkpoints/ final_metrics.json")
-  return (f"results: {rel}/ ({files})\n"
-          f"next:  python -m tpo_jax.evaluate {agent} --episodes 10 --render episode.html\n"
-          f"       make tensorboard RUN={rel}")
+  files = (
+    "ppo/ tpo/ summary.json"
+    if mode == "pair"
+    else ("config.json metrics.csv metrics.jsonl tb/ checkpoints/ final_metrics.json")
+  )
+  return (
+    f"results: {rel}/ ({files})\n"
+    f"next:  python -m tpo_jax.evaluate {agent} --episodes 10 --render episode.html\n"
+    f"       make tensorboard RUN={rel}"
+  )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -609,8 +701,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.resume_changes:
       for field, (old, new) in args.resume_changes.items():
         print(f"resume: {field} {old} -> {new} (from the command line)")
-      resumes.append({"time": time.strftime("%Y-%m-%d %H:%M:%S"), "changed": {
-          f: list(v) for f, v in args.resume_changes.items()}})
+      resumes.append(
+        {
+          "time": time.strftime("%Y-%m-%d %H:%M:%S"),
+          "changed": {f: list(v) for f, v in args.resume_changes.items()},
+        }
+      )
     if resumes:
       record["resumes"] = resumes
     if primary:
@@ -630,27 +726,43 @@ def main(argv: list[str] | None = None) -> int:
   try:
     if args.mode == "pair":
       if args.resume and _progress(run_dir) == 0:
-        print("resume: no checkpoint yet; starting the run from the beginning with its saved "
-              "config")
+        print(
+          "resume: no checkpoint yet; starting the run from the beginning with its saved config"
+        )
       summary = run_pair(config, run_dir, progress=not args.no_progress)
-      final = {k: {m: v.get(m) for m in ("train/return", "eval/return")}
-               for k, v in summary.items() if isinstance(v, dict)}
+      final = {
+        k: {m: v.get(m) for m in ("train/return", "eval/return")}
+        for k, v in summary.items()
+        if isinstance(v, dict)
+      }
       print(json.dumps(final))
     else:
       phases = ("ppo",) if args.mode == "ppo" else ("ppo", "tpo")
-      last = train(config, run_dir, phases, restore=restore, resume=args.resume,
-                   progress=not args.no_progress, record=record)
+      last = train(
+        config,
+        run_dir,
+        phases,
+        restore=restore,
+        resume=args.resume,
+        progress=not args.no_progress,
+        record=record,
+      )
       print(json.dumps({k: last.get(k) for k in ("train/return", "eval/return")}))
   except KeyboardInterrupt:
-    print(f"interrupted {_checkpoint_note(run_dir, args.mode)}; continue with: "
-          f"{resume_command(run_dir)}", file=sys.stderr)
+    print(
+      f"interrupted {_checkpoint_note(run_dir, args.mode)}; continue with: "
+      f"{resume_command(run_dir)}",
+      file=sys.stderr,
+    )
     return 130
   except (TrainError, checkpoint_lib.CheckpointError, config_lib.ConfigError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 1
   except OSError as e:  # a full or read-only disk while writing metrics or events
-    print(f"error: {e.strerror or e}: {e.filename or run_dir}; "
-          f"{_checkpoint_note(run_dir, args.mode)}", file=sys.stderr)
+    print(
+      f"error: {e.strerror or e}: {e.filename or run_dir}; {_checkpoint_note(run_dir, args.mode)}",
+      file=sys.stderr,
+    )
     return 1
   print(_next_steps(run_dir, args.mode))
   return 0

@@ -58,20 +58,33 @@ class Replay:
   @classmethod
   def init(cls, size: int, unroll: int, num_envs: int, obs_size: int, action_size: int):
     zeros = lambda *shape: jnp.zeros((size, unroll, num_envs) + shape, jnp.float32)
-    return cls(obs=zeros(obs_size), mu=zeros(action_size), sigma=zeros(action_size),
-               reward=zeros(), terminated=zeros(), done=zeros(), next_obs=zeros(obs_size),
-               valid=jnp.zeros((size,), jnp.float32), cursor=jnp.zeros((), jnp.int32))
+    return cls(
+      obs=zeros(obs_size),
+      mu=zeros(action_size),
+      sigma=zeros(action_size),
+      reward=zeros(),
+      terminated=zeros(),
+      done=zeros(),
+      next_obs=zeros(obs_size),
+      valid=jnp.zeros((size,), jnp.float32),
+      cursor=jnp.zeros((), jnp.int32),
+    )
 
   def push(self, tr: rollout_lib.Transition) -> Replay:
     """Writes a search rollout ([T, B] leaves) over the oldest slot."""
     slot = self.cursor
     put = lambda buf, x: buf.at[slot].set(x)
     return self.replace(
-        obs=put(self.obs, tr.raw_obs), mu=put(self.mu, tr.extras["mu"]),
-        sigma=put(self.sigma, tr.extras["sigma"]), reward=put(self.reward, tr.reward),
-        terminated=put(self.terminated, tr.terminated), done=put(self.done, tr.done),
-        next_obs=put(self.next_obs, tr.raw_next_obs), valid=self.valid.at[slot].set(1.0),
-        cursor=(slot + 1) % self.valid.shape[0])
+      obs=put(self.obs, tr.raw_obs),
+      mu=put(self.mu, tr.extras["mu"]),
+      sigma=put(self.sigma, tr.extras["sigma"]),
+      reward=put(self.reward, tr.reward),
+      terminated=put(self.terminated, tr.terminated),
+      done=put(self.done, tr.done),
+      next_obs=put(self.next_obs, tr.raw_next_obs),
+      valid=self.valid.at[slot].set(1.0),
+      cursor=(slot + 1) % self.valid.shape[0],
+    )
 
 
 @struct.dataclass
@@ -89,19 +102,19 @@ class TrainState:
 
 
 def make_optimizer(
-    config: config_lib.Config, learning_rate: float | None = None
+  config: config_lib.Config, learning_rate: float | None = None
 ) -> optax.GradientTransformation:
   """Global-norm clipping then Adam. Both phases share one optimizer state (its structure does
   not depend on the learning rate), so the TPO phase may use its own `tpo_learning_rate`."""
   return optax.chain(
-      optax.clip_by_global_norm(config.max_grad_norm),
-      optax.adam(config.learning_rate if learning_rate is None else learning_rate),
+    optax.clip_by_global_norm(config.max_grad_norm),
+    optax.adam(config.learning_rate if learning_rate is None else learning_rate),
   )
 
 
 def make_networks(config: config_lib.Config, env: envs_lib.Env) -> networks_lib.Networks:
   return networks_lib.make_networks(
-      env.observation_size, env.action_size, config.hidden_sizes, config.init_std
+    env.observation_size, env.action_size, config.hidden_sizes, config.init_std
   )
 
 
@@ -129,8 +142,9 @@ def _sgd(loss_fn, optimizer, params, opt_state, data, key, num_epochs, minibatch
   per_env = minibatch_size // envs_per_minibatch  # K
   groups = num_envs // envs_per_minibatch
   if num_samples % per_env:
-    raise ValueError(f"_sgd: minibatch_size {minibatch_size} must divide the {num_samples} x "
-                     f"{num_envs} samples")
+    raise ValueError(
+      f"_sgd: minibatch_size {minibatch_size} must divide the {num_samples} x {num_envs} samples"
+    )
   num_minibatches = groups * (num_samples // per_env)
 
   def one_minibatch(carry, minibatch):
@@ -152,8 +166,11 @@ def _sgd(loss_fn, optimizer, params, opt_state, data, key, num_epochs, minibatch
   def one_epoch(carry, key_epoch):
     key_samples, key_order = jax.random.split(key_epoch)
     order = jax.random.permutation(  # [N, B]: each env's samples in its own random order
-        key_samples, jnp.broadcast_to(jnp.arange(num_samples)[:, None], (num_samples, num_envs)),
-        axis=0, independent=True)
+      key_samples,
+      jnp.broadcast_to(jnp.arange(num_samples)[:, None], (num_samples, num_envs)),
+      axis=0,
+      independent=True,
+    )
     minibatches = jax.tree.map(lambda x: deal(x, order), data)
     if groups > 1:  # interleave the groups (with one group the order is random already)
       sequence = jax.random.permutation(key_order, num_minibatches)
@@ -161,7 +178,7 @@ def _sgd(loss_fn, optimizer, params, opt_state, data, key, num_epochs, minibatch
     return jax.lax.scan(one_minibatch, carry, minibatches)
 
   (params, opt_state), metrics = jax.lax.scan(
-      one_epoch, (params, opt_state), jax.random.split(key, num_epochs)
+    one_epoch, (params, opt_state), jax.random.split(key, num_epochs)
   )
   return params, opt_state, jax.tree.map(jnp.mean, metrics)
 
@@ -178,19 +195,39 @@ def _update_reward_stats(config, state: TrainState, tr: rollout_lib.Transition):
   return normalizer.update_rewards(state.reward_stats, tr.reward, tr.done, config.discount)
 
 
-def _finish(state: TrainState, key, params, opt_state, env_state, episodes,
-            tr: rollout_lib.Transition, reward_stats, replay, metrics):
+def _finish(
+  state: TrainState,
+  key,
+  params,
+  opt_state,
+  env_state,
+  episodes,
+  tr: rollout_lib.Transition,
+  reward_stats,
+  replay,
+  metrics,
+):
   """The next TrainState after an iteration of either phase, and its metrics."""
   # The normaliser learns from this rollout's raw observations after the update, so every
   # sample of an iteration is seen through the same statistics.
   obs_stats = normalizer.update(state.obs_stats, tr.raw_obs)
-  metrics = {**metrics, **rollout_lib.episode_metrics(episodes),
-             "sgd/params_norm": _global_norm(params),
-             "train/reward_scale": normalizer.reward_scale(reward_stats)}
+  metrics = {
+    **metrics,
+    **rollout_lib.episode_metrics(episodes),
+    "sgd/params_norm": _global_norm(params),
+    "train/reward_scale": normalizer.reward_scale(reward_stats),
+  }
   new = state.replace(
-      params=params, opt_state=opt_state, obs_stats=obs_stats, reward_stats=reward_stats,
-      env_state=env_state, episodes=episodes, replay=replay, key=key,
-      iteration=state.iteration + 1, env_steps=state.env_steps + tr.reward.size,
+    params=params,
+    opt_state=opt_state,
+    obs_stats=obs_stats,
+    reward_stats=reward_stats,
+    env_state=env_state,
+    episodes=episodes,
+    replay=replay,
+    key=key,
+    iteration=state.iteration + 1,
+    env_steps=state.env_steps + tr.reward.size,
   )
   return new, metrics
 
@@ -211,23 +248,58 @@ def ppo_iteration(config, env, networks, optimizer, state: TrainState):
     return action, {"log_prob": networks_lib.gaussian_log_prob(mean, std, action)}
 
   env_state, episodes, tr, metrics = rollout_lib.rollout(
-      env, act, functools.partial(networks.value, params), state.obs_stats, state.env_state,
-      state.episodes, key_rollout, config.unroll_length)
+    env,
+    act,
+    functools.partial(networks.value, params),
+    state.obs_stats,
+    state.env_state,
+    state.episodes,
+    key_rollout,
+    config.unroll_length,
+  )
   reward_stats = _update_reward_stats(config, state, tr)
   rewards = _scaled_rewards(config, reward_stats, tr.reward)
-  advantages, targets = losses.gae(rewards, tr.value, tr.next_value, tr.terminated, tr.done,
-                                   config.discount, config.gae_lambda)
-  data = losses.PPOBatch(obs=tr.obs, action=tr.action, log_prob=tr.extras["log_prob"],
-                         value=tr.value, advantage=advantages, target=targets)
+  advantages, targets = losses.gae(
+    rewards, tr.value, tr.next_value, tr.terminated, tr.done, config.discount, config.gae_lambda
+  )
+  data = losses.PPOBatch(
+    obs=tr.obs,
+    action=tr.action,
+    log_prob=tr.extras["log_prob"],
+    value=tr.value,
+    advantage=advantages,
+    target=targets,
+  )
   loss_fn = functools.partial(
-      losses.ppo_loss, networks=networks, clip_eps=config.clip_eps,
-      value_coef=config.value_coef, normalize_advantages=config.normalize_advantages)
+    losses.ppo_loss,
+    networks=networks,
+    clip_eps=config.clip_eps,
+    value_coef=config.value_coef,
+    normalize_advantages=config.normalize_advantages,
+  )
   params, opt_state, sgd_metrics = _sgd(
-      lambda p, b: loss_fn(p, batch=b), optimizer, params, state.opt_state,
-      data, key_sgd, config.num_epochs, config.minibatch_size)
+    lambda p, b: loss_fn(p, batch=b),
+    optimizer,
+    params,
+    state.opt_state,
+    data,
+    key_sgd,
+    config.num_epochs,
+    config.minibatch_size,
+  )
   critic = {"value/explained_variance": losses.explained_variance(tr.value, targets)}
-  return _finish(state, key, params, opt_state, env_state, episodes, tr, reward_stats,
-                 state.replay, {**metrics, **sgd_metrics, **critic})
+  return _finish(
+    state,
+    key,
+    params,
+    opt_state,
+    env_state,
+    episodes,
+    tr,
+    reward_stats,
+    state.replay,
+    {**metrics, **sgd_metrics, **critic},
+  )
 
 
 def tpo_data(config, networks, params, obs_stats, reward_stats, replay: Replay) -> losses.TPOBatch:
@@ -238,11 +310,12 @@ def tpo_data(config, networks, params, obs_stats, reward_stats, replay: Replay) 
   next_values = networks.value(params, normalizer.normalize(obs_stats, replay.next_obs))
   rewards = _scaled_rewards(config, reward_stats, replay.reward)
   _, targets = jax.vmap(
-      lambda r, v, nv, t, d: losses.gae(r, v, nv, t, d, config.discount, config.gae_lambda)
+    lambda r, v, nv, t, d: losses.gae(r, v, nv, t, d, config.discount, config.gae_lambda)
   )(rewards, values, next_values, replay.terminated, replay.done)
   weight = jnp.broadcast_to(replay.valid[:, None, None], replay.reward.shape)
-  return losses.TPOBatch(obs=obs, mu=replay.mu, sigma=replay.sigma, value=values,
-                         target=targets, weight=weight)
+  return losses.TPOBatch(
+    obs=obs, mu=replay.mu, sigma=replay.sigma, value=values, target=targets, weight=weight
+  )
 
 
 def tpo_iteration(config, env, networks, optimizer, search_fn, state: TrainState):
@@ -254,35 +327,66 @@ def tpo_iteration(config, env, networks, optimizer, search_fn, state: TrainState
   def act(key_act, obs, env_state):
     out = search_fn(params, obs_stats, env_state, key_act, scale)
     chosen = jnp.take_along_axis(out.visits, out.action_index[:, None], axis=1)[:, 0]
-    return out.action, {"mu": out.mean, "sigma": out.std, "root_value": out.root_value,
-                        "chosen_visits": chosen.astype(jnp.float32)}
+    return out.action, {
+      "mu": out.mean,
+      "sigma": out.std,
+      "root_value": out.root_value,
+      "chosen_visits": chosen.astype(jnp.float32),
+    }
 
   env_state, episodes, tr, metrics = rollout_lib.rollout(
-      env, act, functools.partial(networks.value, params), obs_stats, state.env_state,
-      state.episodes, key_rollout, config.unroll_length)
+    env,
+    act,
+    functools.partial(networks.value, params),
+    obs_stats,
+    state.env_state,
+    state.episodes,
+    key_rollout,
+    config.unroll_length,
+  )
   replay = state.replay.push(tr)
   reward_stats = _update_reward_stats(config, state, tr)
   data = tpo_data(config, networks, params, obs_stats, reward_stats, replay)
   loss_fn = functools.partial(
-      losses.tpo_loss, networks=networks, clip_eps=config.clip_eps,
-      value_coef=config.value_coef, sigma_coef=config.sigma_coef,
-      log_sigma=config.log_sigma_loss)
+    losses.tpo_loss,
+    networks=networks,
+    clip_eps=config.clip_eps,
+    value_coef=config.value_coef,
+    sigma_coef=config.sigma_coef,
+    log_sigma=config.log_sigma_loss,
+  )
   params, opt_state, sgd_metrics = _sgd(
-      lambda p, b: loss_fn(p, batch=b), optimizer, params, state.opt_state,
-      _merge_replay_and_time(data), key_sgd, config.num_epochs, config.minibatch_size)
+    lambda p, b: loss_fn(p, batch=b),
+    optimizer,
+    params,
+    state.opt_state,
+    _merge_replay_and_time(data),
+    key_sgd,
+    config.num_epochs,
+    config.minibatch_size,
+  )
   search_metrics = {
-      "search/root_value": jnp.mean(tr.extras["root_value"]),
-      "search/chosen_visits": jnp.mean(tr.extras["chosen_visits"]),
-      "search/sigma_ts": jnp.mean(tr.extras["sigma"]),
-      "value/explained_variance": losses.explained_variance(data.value, data.target,
-                                                            data.weight),
+    "search/root_value": jnp.mean(tr.extras["root_value"]),
+    "search/chosen_visits": jnp.mean(tr.extras["chosen_visits"]),
+    "search/sigma_ts": jnp.mean(tr.extras["sigma"]),
+    "value/explained_variance": losses.explained_variance(data.value, data.target, data.weight),
   }
-  return _finish(state, key, params, opt_state, env_state, episodes, tr, reward_stats,
-                 replay, {**metrics, **sgd_metrics, **search_metrics})
+  return _finish(
+    state,
+    key,
+    params,
+    opt_state,
+    env_state,
+    episodes,
+    tr,
+    reward_stats,
+    replay,
+    {**metrics, **sgd_metrics, **search_metrics},
+  )
 
 
 def make_train_step(
-    config: config_lib.Config, env: envs_lib.Env, phases: Sequence[str] = ("ppo", "tpo")
+  config: config_lib.Config, env: envs_lib.Env, phases: Sequence[str] = ("ppo", "tpo")
 ):
   """Returns (init_fn(key) -> TrainState, train_step(state, use_search) -> (state, metrics))."""
   networks = make_networks(config, env)
@@ -294,13 +398,24 @@ def make_train_step(
     params = networks.init(key_params)
     env_state = jax.vmap(env.reset)(jax.random.split(key_env, num_envs))
     obs_stats = normalizer.update(normalizer.init(env.observation_size), env_state.obs)
-    replay = Replay.init(config.replay_iterations + 1, config.unroll_length, num_envs,
-                         env.observation_size, env.action_size)
+    replay = Replay.init(
+      config.replay_iterations + 1,
+      config.unroll_length,
+      num_envs,
+      env.observation_size,
+      env.action_size,
+    )
     return TrainState(
-        params=params, opt_state=optimizer.init(params), obs_stats=obs_stats,
-        reward_stats=normalizer.init_rewards(num_envs), env_state=env_state,
-        episodes=rollout_lib.init_episode_stats(num_envs), replay=replay, key=key_state,
-        iteration=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.int32),
+      params=params,
+      opt_state=optimizer.init(params),
+      obs_stats=obs_stats,
+      reward_stats=normalizer.init_rewards(num_envs),
+      env_state=env_state,
+      episodes=rollout_lib.init_episode_stats(num_envs),
+      replay=replay,
+      key=key_state,
+      iteration=jnp.zeros((), jnp.int32),
+      env_steps=jnp.zeros((), jnp.int32),
     )
 
   if set(phases) - {"ppo", "tpo"} or not phases:
@@ -310,7 +425,8 @@ def make_train_step(
     search_fn = search_lib.make_search_fn(env, networks, config.search)
     tpo_optimizer = make_optimizer(config, config.tpo_learning_rate)
     branches["tpo"] = functools.partial(
-        tpo_iteration, config, env, networks, tpo_optimizer, search_fn)
+      tpo_iteration, config, env, networks, tpo_optimizer, search_fn
+    )
 
   def _with_all_keys(fn, keys):
     def wrapped(state):
@@ -330,10 +446,12 @@ def make_train_step(
       shapes = [jax.eval_shape(branches[p], state)[1] for p in phases]
       keys = sorted(set().union(*shapes))
       new, metrics = jax.lax.cond(
-          use_search, _with_all_keys(branches["tpo"], keys), _with_all_keys(branches["ppo"], keys),
-          state)
+        use_search,
+        _with_all_keys(branches["tpo"], keys),
+        _with_all_keys(branches["ppo"], keys),
+        state,
+      )
     metrics["train/phase_tpo"] = jnp.asarray(use_search, jnp.float32)
     return new, metrics
 
   return init_fn, train_step
-

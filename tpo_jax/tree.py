@@ -91,21 +91,21 @@ def empty(batch_size: int, num_nodes: int, num_actions: int, action_size: int, s
   b, n, k = batch_size, num_nodes, num_actions
   zeros = jnp.zeros((b, n, k), jnp.float32)
   return Tree(
-      node_visits=jnp.zeros((b, n), jnp.int32),
-      node_raw_values=jnp.zeros((b, n), jnp.float32),
-      node_value_sums=jnp.zeros((b, n), jnp.float32),
-      parents=jnp.full((b, n), Tree.NO_PARENT, jnp.int32),
-      action_from_parent=jnp.zeros((b, n), jnp.int32),
-      children_index=jnp.full((b, n, k), Tree.UNVISITED, jnp.int32),
-      children_actions=jnp.zeros((b, n, k, action_size), jnp.float32),
-      children_priors=zeros,
-      children_visits=jnp.zeros((b, n, k), jnp.int32),
-      children_value_sums=zeros,
-      children_rewards=zeros,
-      children_discounts=zeros,
-      children_values=zeros,
-      children_done=jnp.zeros((b, n, k), bool),
-      states=states,
+    node_visits=jnp.zeros((b, n), jnp.int32),
+    node_raw_values=jnp.zeros((b, n), jnp.float32),
+    node_value_sums=jnp.zeros((b, n), jnp.float32),
+    parents=jnp.full((b, n), Tree.NO_PARENT, jnp.int32),
+    action_from_parent=jnp.zeros((b, n), jnp.int32),
+    children_index=jnp.full((b, n, k), Tree.UNVISITED, jnp.int32),
+    children_actions=jnp.zeros((b, n, k, action_size), jnp.float32),
+    children_priors=zeros,
+    children_visits=jnp.zeros((b, n, k), jnp.int32),
+    children_value_sums=zeros,
+    children_rewards=zeros,
+    children_discounts=zeros,
+    children_values=zeros,
+    children_done=jnp.zeros((b, n, k), bool),
+    states=states,
   )
 
 
@@ -209,13 +209,13 @@ Q_TRANSFORM_FNS: dict[str, QTransform] = {"none": q_identity, "minmax": q_minmax
 
 
 def puct_scores(
-    tree: Tree,
-    node: jax.Array,
-    c_puct: float,
-    edges: Edges = EAGER,
-    transform: Callable[[jax.Array], jax.Array] = lambda q: q,
-    pending=None,
-    virtual_loss: float = 0.0,
+  tree: Tree,
+  node: jax.Array,
+  c_puct: float,
+  edges: Edges = EAGER,
+  transform: Callable[[jax.Array], jax.Array] = lambda q: q,
+  pending=None,
+  virtual_loss: float = 0.0,
 ) -> jax.Array:
   """Q + U of Eq. (1) for the K children of `node`, with a virtual loss for pending simulations.
 
@@ -249,12 +249,12 @@ def puct_scores(
 
 
 def select(
-    tree: Tree,
-    c_puct: float,
-    edges: Edges = EAGER,
-    q_transform: QTransform = q_identity,
-    pending=None,
-    virtual_loss: float = 0.0,
+  tree: Tree,
+  c_puct: float,
+  edges: Edges = EAGER,
+  q_transform: QTransform = q_identity,
+  pending=None,
+  virtual_loss: float = 0.0,
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
   """Descends from the root by argmax(Q + U) until an edge without a node.
 
@@ -311,10 +311,10 @@ def backup(tree: Tree, node, action, leaf_value, apply) -> Tree:
     (edge_visits, edge_sums, node_visits, node_sums), node, action, value, live, depth = carry
     ret = tree.children_rewards[node, action] + tree.children_discounts[node, action] * value
     stats = (
-        edge_visits.at[node, action].add(live.astype(jnp.int32)),
-        edge_sums.at[node, action].add(jnp.where(live, value, 0.0)),
-        node_visits.at[node].add(live.astype(jnp.int32)),
-        node_sums.at[node].add(jnp.where(live, ret, 0.0)),
+      edge_visits.at[node, action].add(live.astype(jnp.int32)),
+      edge_sums.at[node, action].add(jnp.where(live, value, 0.0)),
+      node_visits.at[node].add(live.astype(jnp.int32)),
+      node_sums.at[node].add(jnp.where(live, ret, 0.0)),
     )
     parent = tree.parents[node]
     live = live & (parent != Tree.NO_PARENT)
@@ -324,10 +324,10 @@ def backup(tree: Tree, node, action, leaf_value, apply) -> Tree:
   init = (stats, node, action, leaf_value, apply, jnp.int32(0))
   stats = jax.lax.while_loop(cond, body, init)[0]
   return tree.replace(
-      children_visits=stats[0],
-      children_value_sums=stats[1],
-      node_visits=stats[2],
-      node_value_sums=stats[3],
+    children_visits=stats[0],
+    children_value_sums=stats[1],
+    node_visits=stats[2],
+    node_value_sums=stats[3],
   )
 
 
@@ -349,8 +349,10 @@ def add_nodes(tree: Tree, first, parent, action, raw_value, expansion: Expansion
   b, p = parent.shape
   chex.assert_shape([parent, action, raw_value, create], (b, p))
   chex.assert_shape(expansion.actions, (b, p, k, tree.children_actions.shape[-1]))
-  chex.assert_shape([expansion.priors, expansion.rewards, expansion.discounts, expansion.values,
-                     expansion.done], (b, p, k))
+  chex.assert_shape(
+    [expansion.priors, expansion.rewards, expansion.discounts, expansion.values, expansion.done],
+    (b, p, k),
+  )
 
   def put(x, v, fill):
     mask = create.reshape(create.shape + (1,) * (v.ndim - create.ndim))
@@ -362,19 +364,18 @@ def add_nodes(tree: Tree, first, parent, action, raw_value, expansion: Expansion
   # Batched over trees (vmap), so each device scatters into its own envs' trees (see set_edges).
   link = jax.vmap(lambda x, t, a, i: x.at[t, a].set(i, mode="drop"))
   return tree.replace(
-      node_visits=put(tree.node_visits, jnp.ones_like(parent), 0),
-      node_raw_values=put(tree.node_raw_values, raw_value, 0.0),
-      node_value_sums=put(tree.node_value_sums, raw_value, 0.0),
-      parents=put(tree.parents, parent, Tree.NO_PARENT),
-      action_from_parent=put(tree.action_from_parent, action, 0),
-      children_index=link(tree.children_index, target, action,
-                          jnp.broadcast_to(index, parent.shape)),
-      children_actions=put(tree.children_actions, expansion.actions, 0.0),
-      children_priors=put(tree.children_priors, expansion.priors, 0.0),
-      children_rewards=put(tree.children_rewards, expansion.rewards, 0.0),
-      children_discounts=put(tree.children_discounts, expansion.discounts, 0.0),
-      children_values=put(tree.children_values, expansion.values, 0.0),
-      children_done=put(tree.children_done, expansion.done, False),
+    node_visits=put(tree.node_visits, jnp.ones_like(parent), 0),
+    node_raw_values=put(tree.node_raw_values, raw_value, 0.0),
+    node_value_sums=put(tree.node_value_sums, raw_value, 0.0),
+    parents=put(tree.parents, parent, Tree.NO_PARENT),
+    action_from_parent=put(tree.action_from_parent, action, 0),
+    children_index=link(tree.children_index, target, action, jnp.broadcast_to(index, parent.shape)),
+    children_actions=put(tree.children_actions, expansion.actions, 0.0),
+    children_priors=put(tree.children_priors, expansion.priors, 0.0),
+    children_rewards=put(tree.children_rewards, expansion.rewards, 0.0),
+    children_discounts=put(tree.children_discounts, expansion.discounts, 0.0),
+    children_values=put(tree.children_values, expansion.values, 0.0),
+    children_done=put(tree.children_done, expansion.done, False),
   )
 
 
@@ -393,15 +394,15 @@ def set_edges(tree: Tree, node, action, reward, discount, value, done, apply) ->
     return jax.vmap(one)(x, target, action, v.astype(x.dtype))
 
   return tree.replace(
-      children_rewards=put(tree.children_rewards, reward),
-      children_discounts=put(tree.children_discounts, discount),
-      children_values=put(tree.children_values, value),
-      children_done=put(tree.children_done, done),
+    children_rewards=put(tree.children_rewards, reward),
+    children_discounts=put(tree.children_discounts, discount),
+    children_values=put(tree.children_values, value),
+    children_done=put(tree.children_done, done),
   )
 
 
 def root_statistics(
-    tree: Tree, sigma_target: str = "visits", clip: float | None = None
+  tree: Tree, sigma_target: str = "visits", clip: float | None = None
 ) -> tuple[jax.Array, jax.Array]:
   """Eq. (3) and the spread target, over the root's children ([..., A] each).
 
