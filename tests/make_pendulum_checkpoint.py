@@ -1,6 +1,8 @@
 """Regenerates tests/data/pendulum_ppo: the saved PPO checkpoint the TPO regression guard
-(tests/test_train.py::test_tpo_from_a_saved_pendulum_checkpoint_keeps_its_std_and_return)
-starts from.   python tests/make_pendulum_checkpoint.py   (about a minute on CPU)
+(tests/test_train.py::test_tpo_from_a_saved_pendulum_checkpoint_*) starts from: seed 0 of the
+CPU suite's pendulum run at its switch (128 envs x 16 steps, 50 PPO iterations; train return
+about -275, deterministic about -193, a critic that explains most of the return's variance).
+  python tests/make_pendulum_checkpoint.py   (about a minute on CPU)
 """
 
 import os
@@ -15,15 +17,15 @@ from tpo_jax import train as train_cli
 
 HERE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "pendulum_ppo")
 OVERRIDES = {
-  "num_envs": 64,
+  "num_envs": 128,
   "unroll_length": 16,
   "minibatch_size": 128,
   "num_epochs": 10,
-  "total_steps": 64 * 16 * 90,
+  "total_steps": 128 * 16 * 100,
   "num_simulations": 8,
   "num_actions": 8,
 }
-PPO_ITERATIONS = 60
+PPO_ITERATIONS = 50
 
 
 def config():

@@ -237,20 +237,22 @@ def pendulum_guard():
 
 def test_tpo_from_a_saved_pendulum_checkpoint_keeps_its_std(pendulum_guard):
   """Regression guard for the sigma collapse: a few TPO iterations from a saved PPO checkpoint
-  must keep the policy's std above half its value at the switch. The paper-literal targets
-  (sigma_target="visits", raw Q, c2 = 1: `experiments/configs/paper_literal.json`) shrink it every
-  iteration and fail this (measured: 0.59 -> 0.11 in 8 iterations; the default: 0.59 -> 0.62)."""
+  must keep the policy's std above half its value at the switch. Measured: 0.56 -> 0.58 with the
+  defaults; the paper-literal targets collapse it (next test)."""
   (std_before, _), (std_after, _) = pendulum_guard
   assert std_after > 0.5 * std_before, (std_before, std_after)
 
 
-@pytest.mark.xfail(
-  strict=True,
-  reason="known shortfall (docs/fidelity.md): from this lightly "
-  "trained checkpoint (-813 train return) 8 TPO iterations lower the "
-  "deterministic return, -243 -> -594 measured (PPO continued 8 iterations "
-  "lowers it too, to -432); strict, so a fix shows up",
-)
 def test_tpo_from_a_saved_pendulum_checkpoint_keeps_its_deterministic_return(pendulum_guard):
+  """...and the policy mean must not end below the PPO policy it started from. Measured: -192.6
+  -> -170.5 (8 more PPO iterations from the same checkpoint: -177.4)."""
   (_, ret_before), (_, ret_after) = pendulum_guard
   assert ret_after >= ret_before, (ret_before, ret_after)
+
+
+def test_the_guard_catches_the_paper_literal_collapse():
+  """The guard can fail: with sigma_TS the visits' spread, raw Q and no reward normalisation
+  (`experiments/configs/paper_literal.json`) the std falls 0.56 -> 0.17 and the deterministic
+  return to -204.7 in the same 8 iterations."""
+  (std_before, _), (std_after, _) = tpo_from_saved_pendulum_checkpoint(**PAPER_LITERAL)
+  assert std_after < 0.5 * std_before, (std_before, std_after)
