@@ -63,6 +63,16 @@ def test_tiny_sweep_runs_every_point_and_reports(tiny):
       for name in ("config.json", "metrics.jsonl", "final_metrics.json"):
         assert os.path.isfile(os.path.join(run.run_dir, branch, name)), (branch, name)
     assert os.path.isfile(os.path.join(run.run_dir, "summary.json"))
+    # The critic's explained variance at the switch: the mean of the PPO rows up to it.
+    with open(os.path.join(run.run_dir, "ppo", "metrics.jsonl")) as f:
+      rows = [json.loads(line) for line in f]
+    with open(os.path.join(run.run_dir, "summary.json")) as f:
+      summary = json.load(f)
+    switch = summary["switch_iteration"]
+    expected = np.mean(
+      [r["value/explained_variance"] for r in rows if switch - 5 < r["train/iteration"] <= switch]
+    )
+    assert summary["critic_explained_variance_at_switch"] == pytest.approx(expected)
   made = sorted(os.listdir(os.path.join(out, "report")))
   assert made == [
     "ablation.png",

@@ -113,6 +113,21 @@ def test_phase_switches_at_rho():
   assert all(float(m["search/chosen_visits"]) >= 1.0 for m in history[3:])
 
 
+def test_the_switch_notes_a_critic_that_explains_little():
+  from tpo_jax import train as train_cli
+
+  rows = [
+    {"train/iteration": i, "value/explained_variance": ev}
+    for i, ev in enumerate([0.9, 0.9, 0.8, 0.2, 0.1, 0.0, -0.1, 0.99], start=1)
+  ]
+  # The last 5 PPO iterations up to the switch (3..7): mean(0.8, 0.2, 0.1, 0.0, -0.1) = 0.2.
+  assert train_cli.critic_at_switch(rows, 7) == pytest.approx(0.2)
+  assert "explains 0.20 of the return's variance" in train_cli.critic_note(0.2)
+  assert train_cli.critic_at_switch(rows, 5) == pytest.approx(0.58)  # 0.9 .. 0.1
+  assert train_cli.critic_note(0.58) is None
+  assert train_cli.critic_at_switch(rows[:0], 7) is None and train_cli.critic_note(None) is None
+
+
 def test_combined_step_traced_once_per_phase_configuration():
   c = _tpo_config(total_steps=16 * 16 * 4)
   env = envs.load("point", c.episode_length)

@@ -458,8 +458,15 @@ def execute(run: Run, spec_name: str, progress: bool = False) -> str:
       for b in ("ppo", "tpo"):
         with open(os.path.join(run.run_dir, b, "final_metrics.json")) as f:
           branches[b] = json.load(f)
+      switch = run.config.switch_iteration
+      with open(os.path.join(run.run_dir, "ppo", "metrics.jsonl")) as f:
+        critic = train_lib.critic_at_switch([json.loads(x) for x in f if x.strip()], switch)
       with open(summary, "w") as f:
-        json.dump({**branches, "switch_iteration": run.config.switch_iteration}, f, indent=2)
+        json.dump(
+          {**branches, "switch_iteration": switch, "critic_explained_variance_at_switch": critic},
+          f,
+          indent=2,
+        )
     return "skipped"
   os.makedirs(run.run_dir, exist_ok=True)
   _write_record(run, spec_name)

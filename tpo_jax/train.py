@@ -406,6 +406,37 @@ def _host_row(metrics: dict, seeds: int) -> dict:
   return row
 
 
+# The search ranks children by r + gamma v(s'): a TPO phase that starts while the critic explains
+# little of the return follows it astray (docs/fidelity.md). Below this mean explained variance of
+# the last CRITIC_WINDOW PPO iterations, the switch prints a note.
+CRITIC_READY = 0.3
+CRITIC_WINDOW = 5
+
+
+def critic_at_switch(rows: list[dict], switch: int) -> float | None:
+  """Mean `value/explained_variance` of the PPO iterations switch - CRITIC_WINDOW + 1 .. switch
+  (metrics rows, 1-based `train/iteration`); None when none of them is logged."""
+  evs = [
+    r["value/explained_variance"]
+    for r in rows
+    if switch - CRITIC_WINDOW < r.get("train/iteration", 0) <= switch
+    and "value/explained_variance" in r
+  ]
+  return float(np.mean(evs)) if evs else None
+
+
+def critic_note(explained_variance: float | None) -> str | None:
+  """The one-line note for a switch with an unready critic, or None."""
+  if explained_variance is None or explained_variance >= CRITIC_READY:
+    return None
+  return (
+    f"note: at the switch the critic explains {explained_variance:.2f} of the return's variance "
+    f"(value/explained_variance, last {CRITIC_WINDOW} PPO iterations); the search ranks children "
+    f"by r + gamma v(s'), so TPO may follow a critic that has not learned the task yet "
+    f"(docs/fidelity.md); more PPO steps before the switch give it time"
+  )
+
+
 def _uses_search(phases, iteration: int, switch_iteration: int) -> bool:
   """Algorithm 1, line 2: iteration i (0-based) is a TPO iteration iff i >= ρ·N."""
   if "tpo" not in phases:
@@ -551,6 +582,7 @@ def train(
   final_path = os.path.join(run_dir, "final_metrics.json")
   last = json.load(open(final_path)) if os.path.exists(final_path) else {}
   sps_start, steps_start = time.time(), None
+  ppo_rows = []  # this launch's rows up to the switch (the critic note)
   try:
     # ---- the pure part ends here: below, Python only loops, logs and saves ----
     for it in range(start, end):
@@ -589,6 +621,12 @@ def train(
         row.update(_host_row(jax.device_get(evaluate(state)), seeds))
       writer.write(env_steps, row)
       last = row
+      if "ppo" in phases and "tpo" in phases:  # one program switching phase: note an unready critic
+        ppo_rows.append(row)
+        if it + 1 == config.switch_iteration and primary:
+          note = critic_note(critic_at_switch(ppo_rows, config.switch_iteration))
+          if note:
+            (bar.write if bar is not None else print)(note)
       if bar is not None:
         ret = row.get("train/return", float("nan"))
         phase = "tpo" if _uses_search(phases, it, config.switch_iteration) else "ppo"
@@ -630,6 +668,11 @@ def run_pair(config, run_dir, progress=True) -> dict:
     ppo = train(
       config, ppo_dir, ("ppo",), resume=resume_ppo, progress=progress, keep_steps=(switch,)
     )
+  with open(os.path.join(ppo_dir, "metrics.jsonl")) as f:
+    critic = critic_at_switch([json.loads(line) for line in f if line.strip()], switch)
+  note = critic_note(critic)
+  if note and _is_primary():
+    print(note)
   resume_tpo = checkpoint_lib.latest_complete(os.path.join(tpo_dir, "checkpoints")) is not None
   source = os.path.join(ppo_dir, "checkpoints", str(switch))
   origin = "resuming its own checkpoint" if resume_tpo else f"from {source}"
@@ -642,7 +685,12 @@ def run_pair(config, run_dir, progress=True) -> dict:
     resume=resume_tpo,
     progress=progress,
   )
-  summary = {"ppo": ppo, "tpo": tpo, "switch_iteration": switch}
+  summary = {
+    "ppo": ppo,
+    "tpo": tpo,
+    "switch_iteration": switch,
+    "critic_explained_variance_at_switch": critic,
+  }
   if _is_primary():
     with open(os.path.join(run_dir, "summary.json"), "w") as f:
       json.dump(summary, f, indent=2)
