@@ -621,8 +621,8 @@ def train(
         row.update(_host_row(jax.device_get(evaluate(state)), seeds))
       writer.write(env_steps, row)
       last = row
-      if "ppo" in phases and "tpo" in phases:  # one program switching phase: note an unready critic
-        ppo_rows.append(row)
+      if "ppo" in phases and "tpo" in phases and it < config.switch_iteration:
+        ppo_rows.append(row)  # one program switching phase: note an unready critic at the switch
         if it + 1 == config.switch_iteration and primary:
           note = critic_note(critic_at_switch(ppo_rows, config.switch_iteration))
           if note:
