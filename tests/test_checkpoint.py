@@ -11,11 +11,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from cli_child import ROOT, child_env
 
 from tpo_jax import checkpoint, envs, train, train_step
 from tpo_jax import config as config_lib
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SMALL = [
   "--env",
   "point",
@@ -40,12 +40,7 @@ SMALL = [
 
 
 def _cli(tmp_path, *args, **kwargs):
-  env = {
-    **os.environ,
-    "PYTHONPATH": ROOT,
-    "JAX_PLATFORMS": "cpu",
-    "TPO_JAX_CACHE": os.path.join(ROOT, ".cache", "jax-tests"),
-  }
+  env = child_env()
   return subprocess.run(
     [sys.executable, "-m", "tpo_jax.train", *SMALL, "--run_dir", str(tmp_path), *args],
     env=env,
@@ -187,12 +182,7 @@ def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
   steps = ["--total_steps", str(8 * 8 * 60), "--checkpoint_every", "5", "--mode", "ppo"]
   full = _cli(tmp_path, *steps, "--name", "full")
   assert full.returncode == 0, full.stderr[-2000:]
-  env = {
-    **os.environ,
-    "PYTHONPATH": ROOT,
-    "JAX_PLATFORMS": "cpu",
-    "TPO_JAX_CACHE": os.path.join(ROOT, ".cache", "jax-tests"),
-  }
+  env = child_env()
   proc = subprocess.Popen(
     [
       sys.executable,
@@ -238,12 +228,7 @@ def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
 
 
 def test_sigint_saves_a_checkpoint(tmp_path):
-  env = {
-    **os.environ,
-    "PYTHONPATH": ROOT,
-    "JAX_PLATFORMS": "cpu",
-    "TPO_JAX_CACHE": os.path.join(ROOT, ".cache", "jax-tests"),
-  }
+  env = child_env()
   proc = subprocess.Popen(
     [
       sys.executable,

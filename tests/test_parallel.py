@@ -22,11 +22,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from cli_child import ROOT, child_env
 
 from tpo_jax import config as config_lib
 from tpo_jax import envs, parallel, train_step
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NUM_DEVICES = 4
 # Both phases, episodes that end (and auto-reset) inside the run, P = 2 parallel simulations.
 # 4 iterations of 8 envs x 8 steps: 2 PPO, then 2 TPO.
@@ -115,13 +115,10 @@ def test_env_batch_leaves_are_split_and_the_rest_replicated(num_seeds):
 def _run_worker(args: list[str], num_devices: int = NUM_DEVICES, timeout: int = 600):
   """This file run as a script on `num_devices` forced CPU devices; returns the finished process."""
   flags = os.environ.get("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
-  env = {
-    **os.environ,
-    "PYTHONPATH": ROOT,
-    "JAX_PLATFORMS": "cpu",
-    "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count={num_devices}",
-    "JAX_DEFAULT_MATMUL_PRECISION": "highest",
-  }
+  env = child_env(
+    XLA_FLAGS=f"{flags} --xla_force_host_platform_device_count={num_devices}",
+    JAX_DEFAULT_MATMUL_PRECISION="highest",
+  )
   done = subprocess.run(
     [sys.executable, os.path.abspath(__file__), *args],
     env=env,
@@ -461,16 +458,12 @@ def _two_processes(run_dir, log_dir, flags, timeout) -> list[tuple[int, str, str
   """
   port, procs, logs = _free_port(), [], []
   for rank in (0, 1):
-    env = {
-      **os.environ,
-      "PYTHONPATH": ROOT,
-      "JAX_PLATFORMS": "cpu",
-      "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false --xla_force_host_platform_device_count=2",
-      "JAX_COORDINATOR_ADDRESS": f"127.0.0.1:{port}",
-      "JAX_NUM_PROCESSES": "2",
-      "JAX_PROCESS_ID": str(rank),
-      "TPO_JAX_CACHE": os.path.join(ROOT, ".cache", "jax-tests"),
-    }
+    env = child_env(
+      XLA_FLAGS="--xla_cpu_multi_thread_eigen=false --xla_force_host_platform_device_count=2",
+      JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
+      JAX_NUM_PROCESSES="2",
+      JAX_PROCESS_ID=str(rank),
+    )
     out, err = (
       open(os.path.join(log_dir, f"{len(os.listdir(log_dir))}-{rank}.{s}"), "w+")
       for s in ("out", "err")

@@ -11,11 +11,11 @@ import time
 import warnings
 
 import pytest
+from cli_child import ROOT, child_env
 
 from tpo_jax import checkpoint, cli, evaluate, logger, train
 from tpo_jax import config as config_lib
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SMALL = [
   "--env",
   "point",
@@ -162,12 +162,7 @@ def test_a_bad_search_setting_is_refused_in_every_mode_before_a_folder_exists(tm
 
 
 def test_ctrl_c_on_a_checkpoint_iteration_saves_once_and_exits_130(tmp_path):
-  env = {
-    **os.environ,
-    "PYTHONPATH": ROOT,
-    "JAX_PLATFORMS": "cpu",
-    "TPO_JAX_CACHE": os.path.join(ROOT, ".cache", "jax-tests"),
-  }
+  env = child_env()
   proc = subprocess.Popen(
     [
       sys.executable,

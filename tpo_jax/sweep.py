@@ -459,8 +459,7 @@ def execute(run: Run, spec_name: str, progress: bool = False) -> str:
         with open(os.path.join(run.run_dir, b, "final_metrics.json")) as f:
           branches[b] = json.load(f)
       switch = run.config.switch_iteration
-      with open(os.path.join(run.run_dir, "ppo", "metrics.jsonl")) as f:
-        critic = train_lib.critic_at_switch([json.loads(x) for x in f if x.strip()], switch)
+      critic = train_lib.branch_critic_at_switch(os.path.join(run.run_dir, "ppo"), switch)
       with open(summary, "w") as f:
         json.dump(
           {**branches, "switch_iteration": switch, "critic_explained_variance_at_switch": critic},

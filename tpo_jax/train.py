@@ -425,6 +425,12 @@ def critic_at_switch(rows: list[dict], switch: int) -> float | None:
   return float(np.mean(evs)) if evs else None
 
 
+def branch_critic_at_switch(ppo_dir: str, switch: int) -> float | None:
+  """`critic_at_switch` of a pair run's PPO branch, from its metrics.jsonl."""
+  with open(os.path.join(ppo_dir, "metrics.jsonl")) as f:
+    return critic_at_switch([json.loads(line) for line in f if line.strip()], switch)
+
+
 def critic_note(explained_variance: float | None) -> str | None:
   """The one-line note for a switch with an unready critic, or None."""
   if explained_variance is None or explained_variance >= CRITIC_READY:
@@ -668,8 +674,7 @@ def run_pair(config, run_dir, progress=True) -> dict:
     ppo = train(
       config, ppo_dir, ("ppo",), resume=resume_ppo, progress=progress, keep_steps=(switch,)
     )
-  with open(os.path.join(ppo_dir, "metrics.jsonl")) as f:
-    critic = critic_at_switch([json.loads(line) for line in f if line.strip()], switch)
+  critic = branch_critic_at_switch(ppo_dir, switch)
   note = critic_note(critic)
   if note and _is_primary():
     print(note)
