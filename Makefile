@@ -47,7 +47,7 @@ format: $(STAMP)
 	$(BIN)/ruff format tpo_jax tests benchmarks experiments
 
 eval: $(STAMP)
-	$(if $(RUN),,$(error usage: make eval RUN=runs/<name> [ARGS="--episodes 10 --render episode.html"]))
+	$(if $(RUN),,$(error usage: make eval RUN=runs/<name>/tpo (a pair run's branch; runs/<name> in modes tpo, ppo) [ARGS="--episodes 10 --render episode.html"]))
 	$(BIN)/python -m tpo_jax.evaluate $(RUN) $(ARGS)
 
 tensorboard: $(VENV)/.installed-tensorboard

@@ -5,16 +5,16 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from cli_child import ROOT, child_env
+from cli_child import ROOT, child_env, interrupt_train
 
 from tpo_jax import checkpoint, envs, train, train_step
 from tpo_jax import config as config_lib
+from tpo_jax import run_dir as run_dir_lib
 
 SMALL = [
   "--env",
@@ -169,7 +169,7 @@ def test_existing_run_dir_is_never_reused_silently(tmp_path):
   (tmp_path / "r" / "keep.txt").write_text("mine")
   c = config_lib.make("point", overrides={"run_dir": str(tmp_path)})
   with pytest.raises(train.TrainError, match="already exists; continue it with --resume"):
-    train.prepare_run_dir(c, "r", resume=False)
+    run_dir_lib.prepare(c, "r", resume=False)
   assert (tmp_path / "r" / "keep.txt").read_text() == "mine"
 
 
@@ -182,30 +182,18 @@ def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
   steps = ["--total_steps", str(8 * 8 * 60), "--checkpoint_every", "5", "--mode", "ppo"]
   full = _cli(tmp_path, *steps, "--name", "full")
   assert full.returncode == 0, full.stderr[-2000:]
-  env = child_env()
-  proc = subprocess.Popen(
-    [
-      sys.executable,
-      "-m",
-      "tpo_jax.train",
-      *SMALL,
-      "--run_dir",
-      str(tmp_path),
-      *steps,
-      "--name",
-      "killed",
-    ],
-    env=env,
-    cwd=ROOT,
-    stdout=subprocess.DEVNULL,
-    stderr=subprocess.DEVNULL,
-  )
   first = tmp_path / "killed" / "checkpoints" / "5" / "commit_success.txt"
-  deadline = time.time() + 120
-  while not first.exists() and time.time() < deadline and proc.poll() is None:
-    time.sleep(0.02)
-  proc.send_signal(signal.SIGKILL)
-  proc.wait()
+  rc, _, _ = interrupt_train(
+    *SMALL,
+    "--run_dir",
+    str(tmp_path),
+    *steps,
+    "--name",
+    "killed",
+    when=first,
+    signals=(signal.SIGKILL,),
+  )
+  assert rc == -signal.SIGKILL
   last = checkpoint.latest_complete(str(tmp_path / "killed" / "checkpoints"))
   assert last is not None and last < 60, "the kill came too late to test anything"
   # Starting again without --resume is refused; with it, the run continues.
@@ -228,37 +216,21 @@ def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
 
 
 def test_sigint_saves_a_checkpoint(tmp_path):
-  env = child_env()
-  proc = subprocess.Popen(
-    [
-      sys.executable,
-      "-m",
-      "tpo_jax.train",
-      *SMALL,
-      "--run_dir",
-      str(tmp_path),
-      "--total_steps",
-      str(8 * 8 * 100_000),
-      "--mode",
-      "ppo",
-      "--checkpoint_every",
-      "100000",
-      "--name",
-      "int",
-    ],
-    env=env,
-    cwd=ROOT,
-    stdout=subprocess.PIPE,
-    stderr=subprocess.PIPE,
-    text=True,
+  rc, _, err = interrupt_train(
+    *SMALL,
+    "--run_dir",
+    str(tmp_path),
+    "--total_steps",
+    str(8 * 8 * 100_000),
+    "--mode",
+    "ppo",
+    "--checkpoint_every",
+    "100000",
+    "--name",
+    "int",
+    when=tmp_path / "int" / "metrics.jsonl",
   )
-  metrics = tmp_path / "int" / "metrics.jsonl"
-  deadline = time.time() + 120
-  while (not metrics.exists() or metrics.stat().st_size == 0) and time.time() < deadline:
-    time.sleep(0.05)
-  proc.send_signal(signal.SIGINT)
-  _, err = proc.communicate(timeout=120)
-  assert proc.returncode == 130, err[-2000:]
+  assert rc == 130, err[-2000:]
   assert "--resume --name int" in err
   assert checkpoint.latest_complete(str(tmp_path / "int" / "checkpoints")) is not None
 

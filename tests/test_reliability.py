@@ -9,6 +9,7 @@ import pytest
 
 from tpo_jax import checkpoint, envs, losses, normalizer, rollout, train
 from tpo_jax import config as config_lib
+from tpo_jax import run_dir as run_dir_lib
 
 
 class _ExplodingPoint(envs.PointEnv):
@@ -77,7 +78,9 @@ def _small(tmp_path, **kw):
 
 def test_nonfinite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
   c = _small(tmp_path, total_steps=8 * 8 * 3)
-  run_dir = train.prepare_run_dir(c, "r", resume=False)
+  owner = run_dir_lib.prepare(c, "r", resume=False)
+  owner.release()
+  run_dir = owner.run_dir
   train.train(c, run_dir, ("ppo",), progress=False)
   good = checkpoint.latest_complete(os.path.join(run_dir, "checkpoints"))
   assert good == 3

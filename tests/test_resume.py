@@ -4,14 +4,11 @@ import errno
 import json
 import os
 import shutil
-import signal
-import subprocess
 import sys
-import time
 import warnings
 
 import pytest
-from cli_child import ROOT, child_env
+from cli_child import interrupt_train
 
 from tpo_jax import checkpoint, cli, evaluate, logger, train
 from tpo_jax import config as config_lib
@@ -162,40 +159,28 @@ def test_a_bad_search_setting_is_refused_in_every_mode_before_a_folder_exists(tm
 
 
 def test_ctrl_c_on_a_checkpoint_iteration_saves_once_and_exits_130(tmp_path):
-  env = child_env()
-  proc = subprocess.Popen(
-    [
-      sys.executable,
-      "-m",
-      "tpo_jax.train",
-      *SMALL,
-      "--num_evals",
-      "0",
-      "--mode",
-      "ppo",
-      "--total_steps",
-      str(100_000 * IT),
-      "--run_dir",
-      str(tmp_path),
-      "--name",
-      "int",
-    ],
-    env=env,
-    cwd=ROOT,
-    stdout=subprocess.PIPE,
-    stderr=subprocess.PIPE,
-    text=True,
+  rc, _, err = interrupt_train(
+    *SMALL,
+    "--num_evals",
+    "0",
+    "--mode",
+    "ppo",
+    "--total_steps",
+    str(100_000 * IT),
+    "--run_dir",
+    str(tmp_path),
+    "--name",
+    "int",
+    when=tmp_path / "int" / "metrics.jsonl",
   )
-  metrics = tmp_path / "int" / "metrics.jsonl"
-  deadline = time.time() + 120
-  while (not metrics.exists() or metrics.stat().st_size == 0) and time.time() < deadline:
-    time.sleep(0.05)
-  proc.send_signal(signal.SIGINT)
-  _, err = proc.communicate(timeout=120)
-  assert proc.returncode == 130, err[-2000:]
+  assert rc == 130, err[-2000:]
   assert "Traceback" not in err and "StepAlreadyExists" not in err
-  assert f"continue with: python -m tpo_jax.train --resume --name int --run_dir {tmp_path}" in err
-  assert checkpoint.latest_complete(str(tmp_path / "int" / "checkpoints")) is not None
+  # The line names the checkpoint, where a resume continues, and a command that runs as printed.
+  step = checkpoint.latest_complete(str(tmp_path / "int" / "checkpoints"))
+  assert step is not None
+  assert f"interrupted: checkpoint {step} saved in {tmp_path / 'int'}" in err
+  assert f"a resume continues from checkpoint {step}: " in err
+  assert f"{sys.executable} -m tpo_jax.train --resume --name int --run_dir {tmp_path}" in err
 
 
 # ---- 5: damaged checkpoints are found before compiling; resume falls back ---------------------

@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import json
 import math
 import os
 import sys
@@ -44,6 +43,7 @@ from tpo_jax import cli, envs
 from tpo_jax import config as config_lib
 from tpo_jax import render as render_lib
 from tpo_jax import rollout as rollout_lib
+from tpo_jax import run_dir as run_dir_lib
 from tpo_jax import search as search_lib
 
 MODES = ("policy", "search", "both")
@@ -261,9 +261,10 @@ def _table(results: dict, header: str) -> str:
 
 
 def _write_json(path: str, report: dict) -> None:
+  """Atomically (run_dir.write_json: a temporary, then a rename): a full disk leaves no partial
+  or empty file."""
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-  with open(path, "w") as f:
-    json.dump(report, f, indent=2)
+  run_dir_lib.write_json(path, report)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -372,7 +373,11 @@ def main(argv: list[str] | None = None) -> int:
     report[actor] = result
   out = args.out or default_out(os.path.dirname(directory), step)
   print(_table(report, f"{env.name}, step {step}, {args.episodes} episodes, seed {args.seed}"))
-  _write_json(out, report)
+  try:
+    _write_json(out, report)
+  except OSError as e:  # a full or read-only disk: one line, and no file
+    print(f"error: cannot write {out}: {e.strerror or e}", file=sys.stderr)
+    return 1
 
   # ---- pictures: a failure here leaves the results written and exits with code 3 ----
   pictures = {}

@@ -34,6 +34,7 @@ import warnings
 import numpy as np
 
 from tpo_jax import config as config_lib
+from tpo_jax import run_dir as run_dir_lib
 from tpo_jax.stats import (
   BOOTSTRAP_REPS,
   bootstrap_ci,
@@ -166,8 +167,10 @@ def load_results(results_dir: str) -> list[Result]:
       keys = [(f"{seeds[0]}-{seeds[-1]} (mean of {len(seeds)})", RETURN_KEY)]
     for seed, key in keys:
       curves = {a: _curve(rows, key) for a, (rows, _) in sources.items() if rows}
-      finals = {
-        a: _final(os.path.join(d, "final_metrics.json"), key) for a, (_, d) in sources.items()
+      finals = {  # finished branches only (`run_dir.branch_done`)
+        a: _final(os.path.join(d, run_dir_lib.FINAL), key)
+        for a, (_, d) in sources.items()
+        if run_dir_lib.branch_done(d, config.num_iterations)
       }
       results.append(
         Result(

@@ -18,8 +18,9 @@ sweep's record of what it is. Each seed is its own run, so the report has per-se
 `"vmap_seeds": true` trains all seeds of a point in one program instead (`num_seeds`).
 
 Everything, every grid point through `config.make`, is validated before the first run starts.
-Restarted, a sweep skips finished runs (final_metrics.json; pair: summary.json) and resumes the
-others from their latest checkpoint. See docs/sweeps.md.
+Restarted, a sweep skips finished runs (`run_dir.status`: final metrics of the last iteration, in
+both branches of a pair) and resumes the others from their latest checkpoint; a run's folder has
+one owner at a time (a second sweep over it fails that run in one line). See docs/sweeps.md.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from tpo_jax import cli
 from tpo_jax import config as config_lib
 from tpo_jax import envs as envs_lib
 from tpo_jax import report as report_lib
+from tpo_jax import run_dir as run_dir_lib
 from tpo_jax import train as train_lib
 from tpo_jax.search_config import SearchConfig
 
@@ -402,12 +404,7 @@ def _si(x: float) -> str:
   return f"{x:.0f}"
 
 
-def _duration(seconds: float) -> str:
-  if seconds >= 3600:
-    return f"{seconds / 3600:.1f} h"
-  if seconds >= 60:
-    return f"{seconds / 60:.0f} min"
-  return f"{seconds:.0f} s"
+_duration = train_lib.duration
 
 
 # ------------------------------------------------------------------------------------------------
@@ -418,21 +415,9 @@ def _has_checkpoint(run_dir: str) -> bool:
   return checkpoint_lib.latest_complete(os.path.join(run_dir, "checkpoints")) is not None
 
 
-def _finished(run_dir: str) -> bool:
-  return os.path.isfile(os.path.join(run_dir, "final_metrics.json"))
-
-
 def run_status(run: Run) -> str:
-  """'done', 'resume' (a checkpoint to go on from) or 'new'."""
-  d = run.run_dir
-  if run.mode == "pair":
-    ppo, tpo = os.path.join(d, "ppo"), os.path.join(d, "tpo")
-    if os.path.isfile(os.path.join(d, "summary.json")) or (_finished(ppo) and _finished(tpo)):
-      return "done"
-    return "resume" if _has_checkpoint(ppo) or _has_checkpoint(tpo) else "new"
-  if _finished(d):
-    return "done"
-  return "resume" if _has_checkpoint(d) else "new"
+  """'done', 'resume' (a checkpoint to go on from) or 'new' (`run_dir.status`)."""
+  return run_dir_lib.status(run.run_dir, run.mode, run.config.num_iterations)
 
 
 def _drop_stale_logs(run_dir: str) -> None:
@@ -452,31 +437,21 @@ def execute(run: Run, spec_name: str, progress: bool = False) -> str:
   """Runs, resumes or skips one run; returns 'skipped', 'resumed' or 'ran'."""
   status = run_status(run)
   if status == "done":
-    summary = os.path.join(run.run_dir, "summary.json")
-    if run.mode == "pair" and not os.path.isfile(summary):  # killed just before writing it
-      branches = {}
-      for b in ("ppo", "tpo"):
-        with open(os.path.join(run.run_dir, b, "final_metrics.json")) as f:
-          branches[b] = json.load(f)
-      switch = run.config.switch_iteration
-      critic = train_lib.branch_critic_at_switch(os.path.join(run.run_dir, "ppo"), switch)
-      with open(summary, "w") as f:
-        json.dump(
-          {**branches, "switch_iteration": switch, "critic_explained_variance_at_switch": critic},
-          f,
-          indent=2,
-        )
+    if run.mode == "pair" and not os.path.isfile(os.path.join(run.run_dir, run_dir_lib.SUMMARY)):
+      train_lib.pair_summary(run.run_dir, run.config)  # killed just before writing it
     return "skipped"
-  os.makedirs(run.run_dir, exist_ok=True)
-  _write_record(run, spec_name)
-  if run.mode == "pair":  # run_pair resumes each branch from its own checkpoints
-    for branch in ("ppo", "tpo"):
-      _drop_stale_logs(os.path.join(run.run_dir, branch))
-    train_lib.run_pair(run.config, run.run_dir, progress=progress)
-  else:
-    _drop_stale_logs(run.run_dir)
-    phases = ("ppo",) if run.mode == "ppo" else ("ppo", "tpo")
-    train_lib.train(run.config, run.run_dir, phases, resume=status == "resume", progress=progress)
+  with run_dir_lib.own(run.run_dir):  # one owner: a second sweep over the same folder is refused
+    _write_record(run, spec_name)
+    if run.mode == "pair":  # run_pair resumes each branch from its own checkpoints
+      for branch in ("ppo", "tpo"):
+        _drop_stale_logs(os.path.join(run.run_dir, branch))
+      train_lib.run_pair(run.config, run.run_dir, progress=progress)
+    else:
+      _drop_stale_logs(run.run_dir)
+      phases = ("ppo",) if run.mode == "ppo" else ("ppo", "tpo")
+      record = {**run.config.to_dict(), "mode": run.mode, "phases": list(phases)}
+      run_dir_lib.write_record(run.run_dir, record)
+      train_lib.train(run.config, run.run_dir, phases, resume=status == "resume", progress=progress)
   return "resumed" if status == "resume" else "ran"
 
 

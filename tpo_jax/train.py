@@ -13,29 +13,31 @@ progress bar, metrics, evaluation and checkpoints. The pure part is `train_step.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import dataclasses
 import json
 import math
 import os
-import re
 import signal
 import sys
+import threading
 import time
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.experimental import multihost_utils
 
 from tpo_jax import checkpoint as checkpoint_lib
 from tpo_jax import cli, envs, logger, parallel
 from tpo_jax import config as config_lib
+from tpo_jax import run_dir as run_dir_lib
 
 MODES = ("pair", "tpo", "ppo")
 
 
-class TrainError(RuntimeError):
-  """A run that cannot start or go on; one line for the user."""
+# A run that cannot start or go on; one line for the user (the same class as run_dir's).
+TrainError = run_dir_lib.RunError
 
 
 class NonFiniteError(TrainError):
@@ -51,7 +53,6 @@ class NonFiniteError(TrainError):
 RESUMABLE = ("total_steps", "checkpoint_every", "max_to_keep", "num_devices")
 # Keys of a run's config.json beside the config fields.
 RECORD_KEYS = ("mode", "phases", "restore", "resumes")
-_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._=+-]*$")
 
 _EPILOG = """\
 modes:
@@ -62,11 +63,11 @@ modes:
 
 {presets}
 
-examples:
-  python -m tpo_jax.train --env point --preset smoke --name try
-  python -m tpo_jax.train --resume --name try            # every setting from runs/try/config.json
-  python -m tpo_jax.train --resume --name try --total_steps 1e6   # extend it
-  python -m tpo_jax.train --env hopper --mode tpo --restore runs/<run>/ppo/checkpoints/976
+examples (this python; in the repository, `make train ARGS="..."` runs the same):
+  {train} --env point --preset smoke --name try
+  {train} --resume --name try            # every setting from runs/try/config.json
+  {train} --resume --name try --total_steps 1e6   # extend it
+  {train} --env hopper --mode tpo --restore runs/<run>/ppo/checkpoints/976
 
 A resumed run takes every setting from its own config.json; only these may change:
 {resumable}. Negative values parse in both forms: --learning_rate -1e-3 and --learning_rate=-1e-3.
@@ -75,13 +76,17 @@ A resumed run takes every setting from its own config.json; only these may chang
 
 def build_parser() -> argparse.ArgumentParser:
   p = cli.Parser(
-    prog="python -m tpo_jax.train",
+    prog=run_dir_lib.command("train"),
     usage="%(prog)s [--env ENV] [--preset PRESET] [--mode MODE] [--name NAME] "
     "[--resume] [--FIELD VALUE ...]",
     description="Trains PPO, then TPO (tree search policy optimisation), on one "
     "task. Every config field is a flag.",
     formatter_class=argparse.RawDescriptionHelpFormatter,
-    epilog=_EPILOG.format(presets=cli.presets_text(), resumable=", ".join(RESUMABLE)),
+    epilog=_EPILOG.format(
+      presets=cli.presets_text(),
+      resumable=", ".join(RESUMABLE),
+      train=run_dir_lib.command("train"),
+    ),
   )
   p.add_argument(
     "--env", default=None, metavar="ENV", help=f"the task: {', '.join(envs.ALL_ENVS)} (default ant)"
@@ -159,7 +164,7 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, config_lib.Config]:
   if args.resume and not args.name:
     raise config_lib.ConfigError("--resume needs --name of the run to continue")
   if args.name is not None:
-    check_name(args.name)
+    run_dir_lib.check_name(args.name)
   overrides = _explicit(args)
   args.resume_changes, args.record = {}, {}
   if args.resume:
@@ -176,55 +181,6 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, config_lib.Config]:
   return args, config_lib.make(env, preset, overrides)
 
 
-def check_name(name: str) -> None:
-  """A run name is one folder under run_dir: never a path, never outside it."""
-  if not _NAME.match(name) or name in (".", ".."):
-    raise config_lib.ConfigError(
-      f"--name {name!r}: use letters, digits and . _ - = + only, starting with a letter or "
-      f"digit (one folder under run_dir; no '/', no '..')"
-    )
-
-
-def read_record(run_dir: str) -> dict:
-  """A run's config.json: its config fields plus mode (and restore, resumes) as it started.
-
-  Runs made before the mode was recorded: a pair run is recognised by its ppo/ branch, and a
-  single-branch run by its phases.
-  """
-  path = os.path.join(run_dir, "config.json")
-  if not os.path.isfile(path) and os.path.isfile(os.path.join(run_dir, "ppo", "config.json")):
-    path = os.path.join(run_dir, "ppo", "config.json")
-    mode = "pair"
-  else:
-    mode = None
-  if not os.path.isfile(path):
-    why = "does not exist" if not os.path.isdir(run_dir) else "holds no config.json"
-    raise TrainError(
-      f"--resume: run directory {run_dir} {why}; nothing to resume (start it without --resume)"
-    )
-  try:
-    with open(path) as f:
-      record = json.load(f)
-  except (OSError, ValueError) as e:
-    raise TrainError(f"--resume: cannot read {path} ({e})") from None
-  if not isinstance(record, dict):
-    raise TrainError(f"--resume: {path} is not a run's config")
-  if mode is None:
-    mode = record.get("mode") or {("ppo",): "ppo", ("ppo", "tpo"): "tpo"}.get(
-      tuple(record.get("phases") or ()), "pair"
-    )
-  return {**record, "mode": mode}
-
-
-def _progress(run_dir: str) -> int:
-  """The newest complete checkpoint iteration of a run, over its branches (0: none)."""
-  steps = [
-    checkpoint_lib.latest_complete(os.path.join(run_dir, *sub, "checkpoints"))
-    for sub in ((), ("ppo",), ("tpo",))
-  ]
-  return max([s for s in steps if s is not None], default=0)
-
-
 def resume_config(
   args: argparse.Namespace, overrides: dict
 ) -> tuple[config_lib.Config, dict, dict]:
@@ -235,7 +191,7 @@ def resume_config(
   """
   root = overrides.get("run_dir") or config_lib.BASE.run_dir
   run_dir = os.path.abspath(os.path.join(root, args.name))
-  record = read_record(run_dir)
+  record = run_dir_lib.read_record(run_dir)
   fields = {f.name for f in dataclasses.fields(config_lib.Config)}
   unknown = [k for k in record if k not in fields and k not in RECORD_KEYS]
   if unknown:
@@ -269,7 +225,7 @@ def resume_config(
       f"{', '.join(conflicts)}; drop them (only {', '.join(RESUMABLE)} may change on resume), "
       f"or start a new run under another --name"
     )
-  done = _progress(run_dir)
+  done = run_dir_lib.latest_iteration(run_dir)
   if config.num_iterations < done:
     raise config_lib.ConfigError(
       f"--resume: total_steps {config.total_steps} is {config.num_iterations} iterations, but "
@@ -288,87 +244,9 @@ def resume_config(
   return config, record, changes
 
 
-def resume_command(run_dir: str) -> str:
-  """The command that continues `run_dir` exactly, whatever flags started it."""
-  root, name = os.path.split(os.path.abspath(run_dir))
-  cmd = f"python -m tpo_jax.train --resume --name {name}"
-  if root != os.path.abspath(config_lib.BASE.run_dir):
-    cmd += f" --run_dir {root}"
-  return cmd
-
-
-def run_dir_for(config: config_lib.Config, name: str | None) -> str:
-  """The absolute run directory (not created); a generated name when `name` is None."""
-  if name is None:
-    name = f"{config.env}-{config.preset}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
-  check_name(name)
-  return os.path.abspath(os.path.join(config.run_dir, name))
-
-
-def prepare_run_dir(
-  config: config_lib.Config, name: str | None, resume: bool, create: bool = True
-) -> str:
-  """The run directory; an existing one is reused only with --resume. Created when `create`."""
-  run_dir = run_dir_for(config, name)
-  exists = os.path.isdir(run_dir) and os.listdir(run_dir)
-  if exists and not resume:
-    raise TrainError(
-      f"run directory {run_dir} already exists; continue it with --resume: "
-      f"{resume_command(run_dir)}; or pick another --name"
-    )
-  if resume and not exists:
-    raise TrainError(f"--resume: run directory {run_dir} does not exist")
-  if create:
-    make_dirs(run_dir)
-  return run_dir
-
-
-def make_dirs(path: str) -> None:
-  """os.makedirs, and a probe write: a read-only or full disk is one line (TrainError)."""
-  try:
-    os.makedirs(path, exist_ok=True)
-    # A name of this process's own: processes sharing a run directory probe it at once.
-    probe = os.path.join(path, f".write-test-{os.getpid()}")
-    with open(probe, "w") as f:
-      f.write("ok")
-    os.remove(probe)
-  except OSError as e:
-    raise TrainError(f"cannot write to run directory {path}: {e.strerror or e}") from None
-
-
 def _is_primary() -> bool:
   """Process 0 of a multi-process run (or the only process) writes the run's files."""
   return jax.process_index() == 0
-
-
-def prepare_shared_run_dir(
-  config: config_lib.Config, name: str | None, resume: bool, create: bool = True
-) -> str:
-  """`prepare_run_dir` for a run of one or several processes sharing one run directory.
-
-  Process 0 checks and makes the directory; the others accept it once process 0 has, and fail
-  with it (one line, no hang) when process 0 refuses it. A multi-process run needs --name, since
-  a generated name has a timestamp the processes could disagree on.
-  """
-  if jax.process_count() == 1:
-    return prepare_run_dir(config, name, resume, create)
-  if name is None:
-    raise config_lib.ConfigError(
-      "a multi-process run needs --name: every process must name the same run directory"
-    )
-  refused = None
-  if jax.process_index() == 0:
-    try:
-      prepare_run_dir(config, name, resume, create=True)
-    except (TrainError, OSError) as e:
-      refused = e
-  # Every process learns whether process 0 accepted the directory (a collective: all call it).
-  ok = multihost_utils.broadcast_one_to_all(np.int32(refused is None))
-  if refused is not None:
-    raise refused
-  if not ok:
-    raise TrainError(f"process 0 refused the run directory of --name {name} (see its error)")
-  return os.path.abspath(os.path.join(config.run_dir, name))
 
 
 class _NoMetrics:
@@ -385,14 +263,21 @@ class _NoMetrics:
 # Training.
 
 
-def _expected_meta(config, env) -> dict:
+def _sizes_meta(config) -> dict:
+  """What a checkpoint must match that the config alone names (`checkpoint.check_compatible`)."""
   return {
     "env": config.env,
-    "observation_size": env.observation_size,
-    "action_size": env.action_size,
     "hidden_sizes": list(config.hidden_sizes),
     "num_envs": config.num_envs,
     "num_seeds": config.num_seeds,
+  }
+
+
+def _expected_meta(config, env) -> dict:
+  return {
+    **_sizes_meta(config),
+    "observation_size": env.observation_size,
+    "action_size": env.action_size,
   }
 
 
@@ -463,6 +348,7 @@ def _resume_source(ckpt_dir: str, restore: str | None) -> str | None:
     where = checkpoint_lib.set_aside(ckpt_dir, bad)
     print(f"resume: {why}; moved it to {where}; falling back to checkpoint {step}", flush=True)
   if step is not None:
+    print(f"resume: continuing from checkpoint {step} ({ckpt_dir}/{step})", flush=True)
     return os.path.join(ckpt_dir, str(step))
   if restore:
     print(f"resume: no checkpoint in {ckpt_dir} yet; starting again from {restore}", flush=True)
@@ -475,10 +361,211 @@ def _resume_source(ckpt_dir: str, restore: str | None) -> str | None:
   return None
 
 
+def duration(seconds: float) -> str:
+  """`3.2 h`, `14 min` or `40 s`."""
+  if seconds >= 3600:
+    return f"{seconds / 3600:.1f} h"
+  if seconds >= 60:
+    return f"{seconds / 60:.0f} min"
+  return f"{seconds:.0f} s"
+
+
+def eval_iterations(num_iterations: int, num_evals: int) -> set[int]:
+  """The evaluation schedule: num_evals iterations (1-based), evenly spaced, the last at the end."""
+  return {int(round(num_iterations * (i + 1) / num_evals)) for i in range(num_evals)}
+
+
+_LOSS_PREFIXES = ("ppo/", "tpo/", "sgd/")
+
+
+def check_finite(row: dict, iteration: int, ckpt_dir: str) -> None:
+  """Stops the run (NonFiniteError) on a non-finite loss or gradient statistic."""
+  bad = [k for k in row if k.startswith(_LOSS_PREFIXES) and not math.isfinite(row[k])]
+  if not bad:
+    return
+  good = checkpoint_lib.latest_complete(ckpt_dir)
+  kept = (
+    f"the last good checkpoint, iteration {good}, is kept in {ckpt_dir}"
+    if good is not None
+    else "no checkpoint was saved before it"
+  )
+  raise NonFiniteError(
+    f"non-finite {', '.join(bad)} at iteration {iteration}; {kept}; a resume would repeat it: "
+    f"start a new run (another --name) with other settings, e.g. a lower learning_rate"
+  )
+
+
+def _default_sigint() -> None:
+  """Gives SIGINT back its default action (the kernel ends the process at once). libc's signal()
+  through ctypes: Python's signal.signal works in the main thread only, and that one is busy."""
+  libc = ctypes.CDLL(None)
+  libc.signal.restype = ctypes.c_void_p
+  libc.signal.argtypes = (ctypes.c_int, ctypes.c_void_p)
+  libc.signal(int(signal.SIGINT), 0)  # 0 is SIG_DFL
+
+
+class SigintGuard:
+  """Ctrl-C during training: the first finishes the iteration, saves and stops (`requested`);
+  a second one ends the process at once, without that save.
+
+  A Python signal handler runs only between bytecodes, and a TPO iteration is one jitted call of
+  minutes: so the first Ctrl-C is also written to a wakeup pipe (signal.set_wakeup_fd; the C-level
+  handler writes it at once), where a watcher thread reads it, prints the message with
+  `abort_note()` (what is saved, and the resume command), and gives SIGINT its default action.
+  """
+
+  def __init__(self, abort_note: Callable[[], str]):
+    self.abort_note = abort_note
+    self.requested = False
+
+  def _on_sigint(self, signum, frame) -> None:
+    self.requested = True  # the watcher has said so, and made the next Ctrl-C final
+
+  def _watch(self, fd: int) -> None:
+    while data := os.read(fd, 64):
+      if bytes([signal.SIGINT]) in data:
+        self.requested = True
+        try:
+          note = self.abort_note()
+        except Exception:  # the message must not fail the stop
+          note = "see the run's checkpoints"
+        _default_sigint()
+        os.write(
+          2,
+          f"\nstopping after this iteration's checkpoint; Ctrl-C again stops at once, without it "
+          f"({note})\n".encode(),
+        )
+        break
+    os.close(fd)
+
+  def __enter__(self) -> SigintGuard:
+    read, self._write = os.pipe()
+    os.set_blocking(self._write, False)
+    self._old_handler = signal.signal(signal.SIGINT, self._on_sigint)
+    self._old_fd = signal.set_wakeup_fd(self._write, warn_on_full_buffer=False)
+    threading.Thread(target=self._watch, args=(read,), daemon=True).start()
+    return self
+
+  def __exit__(self, *exc) -> None:
+    signal.set_wakeup_fd(self._old_fd)
+    signal.signal(signal.SIGINT, self._old_handler)
+    os.close(self._write)  # the watcher reads end-of-file and closes its end
+
+
+class Progress:
+  """The progress line: a tqdm bar on a terminal; plain lines (at the first and the last
+  iteration, and every PLAIN_EVERY seconds) into a log or pipe, never `\\r` frames."""
+
+  PLAIN_EVERY = 30.0
+
+  def __init__(self, total: int, initial: int, enabled: bool):
+    self.total, self.bar, self.enabled = total, None, enabled
+    self._last_line = None
+    if enabled and sys.stdout.isatty():
+      from tqdm import tqdm
+
+      self.bar = tqdm(total=total, initial=initial, unit="it", dynamic_ncols=True, file=sys.stdout)
+
+  def update(self, iteration: int, text: str) -> None:
+    """After `iteration` (1-based) iterations, with the postfix `text`."""
+    if self.bar is not None:
+      self.bar.set_postfix_str(text)
+      self.bar.update(1)
+      return
+    now = time.time()
+    due = self._last_line is None or now - self._last_line >= self.PLAIN_EVERY
+    if self.enabled and (due or iteration == self.total):
+      print(f"[{iteration}/{self.total}] {text}", flush=True)
+      self._last_line = now
+
+  def write(self, line: str) -> None:
+    (self.bar.write if self.bar is not None else print)(line)
+
+  def close(self) -> None:
+    if self.bar is not None:
+      self.bar.close()
+
+
 def _postfix(phase: str, env_steps: int, sps: float | None, ret: float) -> str:
   """The progress bar's text; sps is shown once known (the first iteration holds the compile)."""
   speed = f"{sps:,.0f}" if sps is not None else "…"
   return f"{phase} steps={env_steps:,} sps={speed} return={ret:.1f}"
+
+
+# A TPO phase estimated above this many seconds gets the cheaper settings beside its estimate.
+COSTLY_SECONDS = 600.0
+
+
+def tpo_eta_note(seconds: float, left: int, config: config_lib.Config) -> str:
+  """The line printed once the TPO phase's iteration time is known: what the rest will take,
+  and, when that is long, the settings that make it cheaper."""
+  note = (
+    f"TPO phase: {seconds:.1f} s per iteration, about {duration(seconds * left)} for the "
+    f"{left} iterations left"
+  )
+  search = config.search
+  cheaper = []
+  if search.num_simulations > 8 or search.num_actions > 8:
+    cheaper.append(
+      f"--num_simulations 8 --num_actions 8 (now S = {search.num_simulations}, "
+      f"K = {search.num_actions})"
+    )
+  if search.parallel_simulations == 1 and search.num_simulations % 4 == 0:
+    cheaper.append("--parallel_simulations 4 (4 leaves per search round; must divide S)")
+  if seconds * left > COSTLY_SECONDS and cheaper:
+    note += f"; cheaper: {', or '.join(cheaper)}"
+  return note
+
+
+def _make_evaluator(config: config_lib.Config, env):
+  """evaluate(state) -> metrics of the deterministic policy; compiled on first use."""
+  from tpo_jax import rollout as rollout_lib
+  from tpo_jax import train_step as train_step_lib
+
+  seeds = config.num_seeds
+  networks = train_step_lib.make_networks(config, env)
+
+  def one(params, obs_stats, key):
+    act = lambda k, obs, s: (networks.policy(params, obs)[0], {})
+    return rollout_lib.evaluate(env, act, obs_stats, key, config.num_eval_envs)
+
+  fn = jax.jit(jax.vmap(one) if seeds > 1 else one)
+
+  def evaluate(state):
+    key = jax.random.PRNGKey(config.seed + 10_000)
+    key = jax.random.split(key, seeds) if seeds > 1 else key
+    return fn(state.params, state.obs_stats, key)
+
+  return evaluate
+
+
+def _build(config: config_lib.Config, env, phases, mesh, source: str | None, expected: dict):
+  """(state, step_fn): the jitted, sharded train step and its first state (restored from
+  `source` when given)."""
+  from tpo_jax import train_step as train_step_lib
+
+  init_fn, step_fn = train_step_lib.make_train_step(config, env, phases)
+  keys = jax.random.split(jax.random.PRNGKey(config.seed), config.num_seeds)
+  if config.num_seeds > 1:
+    init_fn, step_fn = jax.vmap(init_fn), jax.vmap(step_fn, in_axes=(0, None))
+  else:
+    keys = keys[0]
+  # ---- data parallelism (parallel.py): the env batch split over the mesh, the rest replicated;
+  # the same program on 1 device or D.
+  init_fn, step_fn, shardings = parallel.jit_train_step(init_fn, step_fn, keys, mesh)
+  print(parallel.describe(mesh, config.num_envs))
+  state = init_fn(keys)
+  if source:
+    # orbax reads each array straight onto this mesh's sharding (the target's), whatever the
+    # device count of the run that saved it; device_put also places the zero-size leaves.
+    state, _ = checkpoint_lib.restore(source, state, expected)
+    state = jax.device_put(state, shardings)
+  return state, step_fn
+
+
+def _kept_note(ckpt_dir: str) -> str:
+  step = checkpoint_lib.latest_complete(ckpt_dir)
+  return f"checkpoint {step} is kept in {ckpt_dir}" if step is not None else "no checkpoint yet"
 
 
 def train(
@@ -489,20 +576,15 @@ def train(
   resume: bool = False,
   progress: bool = True,
   keep_steps: tuple[int, ...] = (),
-  record: dict | None = None,
+  abort_note: Callable[[], str] | None = None,
 ) -> dict:
   """Trains from scratch, from `restore`, or (resume) from the run's own latest checkpoint.
 
   With `resume`, the newest intact checkpoint of the run is used (damaged newer ones are set
-  aside); without any, `restore` if given, else the beginning. `record` adds keys (mode, ...) to
-  config.json. Returns the final metrics (host floats). Writes config.json, metrics.*, tb/,
-  checkpoints/.
+  aside); without any, `restore` if given, else the beginning. Returns the final metrics (host
+  floats). Writes metrics.*, tb/, checkpoints/ and final_metrics.json; the run's config.json is
+  its caller's (`run_dir.write_record`). `abort_note` is what a second Ctrl-C prints.
   """
-  # The jitted program's modules (flax, optax): imported here, not at the top, so that --help
-  # and a bad flag need not load them.
-  from tpo_jax import rollout as rollout_lib
-  from tpo_jax import train_step as train_step_lib
-
   env = envs.load(config.env, config.episode_length)
   mesh = parallel.make_mesh(parallel.resolve_num_devices(config))  # checks B % D before compiling
   expected = _expected_meta(config, env)
@@ -510,325 +592,279 @@ def train(
   source = _resume_source(ckpt_dir, restore) if resume else restore
   if source:  # verify the files and check the metadata before compiling anything
     checkpoint_lib.check_compatible(checkpoint_lib.read_meta(source)[2], expected, source)
-
   # Several processes: process 0 alone writes the run's files; every process saves checkpoints
   # (orbax's multi-process save is collective: each writes its shards, process 0 the rest).
   primary = _is_primary()
   if primary:
-    make_dirs(run_dir)
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-      json.dump({**config.to_dict(), "phases": list(phases), **(record or {})}, f, indent=2)
-
-  init_fn, step_fn = train_step_lib.make_train_step(config, env, phases)
-  seeds = config.num_seeds
-  keys = jax.random.split(jax.random.PRNGKey(config.seed), seeds)
-  if seeds > 1:
-    init_fn, step_fn = jax.vmap(init_fn), jax.vmap(step_fn, in_axes=(0, None))
-  else:
-    keys = keys[0]
-  # ---- data parallelism (parallel.py): the env batch split over the mesh, the rest replicated;
-  # the same program on 1 device or D.
-  init_fn, step_fn, shardings = parallel.jit_train_step(init_fn, step_fn, keys, mesh)
-  print(parallel.describe(mesh, config.num_envs))
-
-  state = init_fn(keys)
-  if source:
-    # orbax reads each array straight onto this mesh's sharding (the target's), whatever the
-    # device count of the run that saved it; device_put also places the zero-size leaves.
-    state, _ = checkpoint_lib.restore(source, state, expected)
-    state = jax.device_put(state, shardings)
+    run_dir_lib.make_dirs(run_dir)
+  state, step_fn = _build(config, env, phases, mesh, source, expected)
+  # One program of both phases keeps its switch checkpoint too (--max_to_keep's promise).
+  if "ppo" in phases and "tpo" in phases:
+    keep_steps = (*keep_steps, config.switch_iteration)
   checkpointer = checkpoint_lib.Checkpointer(ckpt_dir, config.max_to_keep, keep_steps)
   start = int(np.max(jax.device_get(state.iteration)))
   # Rows logged after the checkpoint we continue from are dropped: they will be logged again.
   keep_until = int(np.max(jax.device_get(state.env_steps)))
   writer = logger.MetricsWriter(run_dir, keep_until=keep_until) if primary else _NoMetrics()
-  meta = {**expected, "config": config.to_dict(), "phases": list(phases)}
-
-  def save(st, it):
-    checkpointer.save(it, st, {**meta, "iteration": it})
-
-  policy_mean_fn = None
-
-  def evaluate(st):
-    nonlocal policy_mean_fn
-    if policy_mean_fn is None:
-      networks = train_step_lib.make_networks(config, env)
-
-      def one(params, obs_stats, key):
-        act = lambda k, obs, s: (networks.policy(params, obs)[0], {})
-        return rollout_lib.evaluate(env, act, obs_stats, key, config.num_eval_envs)
-
-      policy_mean_fn = jax.jit(jax.vmap(one) if seeds > 1 else one)
-    key = jax.random.PRNGKey(config.seed + 10_000)
-    key = jax.random.split(key, seeds) if seeds > 1 else key
-    return policy_mean_fn(st.params, st.obs_stats, key)
-
-  end = config.num_iterations
-  # num_evals evaluations, evenly spaced, the last one at the end of the run.
-  eval_at = {int(round(end * (i + 1) / config.num_evals)) for i in range(config.num_evals)}
-  bar = None
-  if progress and primary:
-    from tqdm import tqdm
-
-    bar = tqdm(total=end, initial=start, unit="it", dynamic_ncols=True, file=sys.stdout)
-
-  interrupted = {"flag": False}
-
-  def on_sigint(signum, frame):
-    if interrupted["flag"]:  # a second Ctrl-C stops now, without the save
-      raise KeyboardInterrupt
-    interrupted["flag"] = True
-    print(
-      "\nstopping after this iteration's checkpoint (Ctrl-C again to stop now)",
-      file=sys.stderr,
-      flush=True,
-    )
-
-  old_handler = signal.signal(signal.SIGINT, on_sigint)
-  final_path = os.path.join(run_dir, "final_metrics.json")
+  bar = Progress(config.num_iterations, start, progress and primary)
+  final_path = os.path.join(run_dir, run_dir_lib.FINAL)
   last = json.load(open(final_path)) if os.path.exists(final_path) else {}
-  sps_start, steps_start = time.time(), None
-  ppo_rows = []  # this launch's rows up to the switch (the critic note)
+  loop = _Loop(config, env, phases, ckpt_dir, start, writer, bar, primary)
+  meta = {**expected, "config": config.to_dict(), "phases": list(phases)}
   try:
-    # ---- the pure part ends here: below, Python only loops, logs and saves ----
-    for it in range(start, end):
-      use_search = jnp.asarray(_uses_search(phases, it, config.switch_iteration))
-      tick = time.time()
-      state, metrics = step_fn(state, use_search)
-      metrics = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
-      seconds = time.time() - tick
-      env_steps = int(np.max(jax.device_get(state.env_steps)))
-      known = steps_start is not None
-      if not known:  # the first iteration includes the compile
-        sps_start, steps_start = time.time(), env_steps
-      sps = (env_steps - steps_start) / max(time.time() - sps_start, 1e-9)
-      row = _host_row(metrics, seeds)
-      row["train/sps"] = sps
-      row["train/iteration"] = it + 1
-      row["train/iteration_seconds"] = seconds
-      if not all(
-        math.isfinite(row.get(k, 0.0)) for k in row if k.startswith(("ppo/", "tpo/", "sgd/"))
-      ):
-        bad = [
-          k for k in row if k.startswith(("ppo/", "tpo/", "sgd/")) and not math.isfinite(row[k])
-        ]
-        good = checkpoint_lib.latest_complete(ckpt_dir)
-        kept = (
-          f"the last good checkpoint, iteration {good}, is kept in {ckpt_dir}"
-          if good is not None
-          else "no checkpoint was saved before it"
-        )
-        raise NonFiniteError(
-          f"non-finite {', '.join(bad)} at iteration {it + 1}; {kept}; a "
-          f"resume would repeat it: start a new run (another --name) with "
-          f"other settings, e.g. a lower learning_rate"
-        )
-      if it + 1 in eval_at:
-        row.update(_host_row(jax.device_get(evaluate(state)), seeds))
-      writer.write(env_steps, row)
-      last = row
-      if "ppo" in phases and "tpo" in phases and it < config.switch_iteration:
-        ppo_rows.append(row)  # one program switching phase: note an unready critic at the switch
-        if it + 1 == config.switch_iteration and primary:
-          note = critic_note(critic_at_switch(ppo_rows, config.switch_iteration))
-          if note:
-            (bar.write if bar is not None else print)(note)
-      if bar is not None:
-        ret = row.get("train/return", float("nan"))
-        phase = "tpo" if _uses_search(phases, it, config.switch_iteration) else "ppo"
-        bar.set_postfix_str(_postfix(phase, env_steps, sps if known else None, ret))
-        bar.update(1)
-      due = (it + 1) % config.checkpoint_every == 0 or it + 1 in (config.switch_iteration, end)
-      if due or interrupted["flag"]:  # one save per iteration, Ctrl-C or not
-        save(state, it + 1)
-      if interrupted["flag"]:
-        raise KeyboardInterrupt
+    with SigintGuard(abort_note or (lambda: _kept_note(ckpt_dir))) as guard:
+      # ---- the pure part ends here: below, Python only loops, logs and saves ----
+      for it in range(start, config.num_iterations):
+        state, last = loop.step(step_fn, state, it)
+        end = config.num_iterations
+        due = (it + 1) % config.checkpoint_every == 0 or it + 1 in (config.switch_iteration, end)
+        if due or guard.requested:  # one save per iteration, Ctrl-C or not
+          checkpointer.save(it + 1, state, {**meta, "iteration": it + 1})
+        if guard.requested:
+          raise KeyboardInterrupt
   finally:
-    signal.signal(signal.SIGINT, old_handler)
-    if bar is not None:
-      bar.close()
+    bar.close()
     writer.close()
     checkpointer.close()
   if primary:
-    with open(final_path, "w") as f:
-      json.dump(last, f, indent=2)
+    run_dir_lib.write_json(final_path, last)
   return last
 
 
-def run_pair(config, run_dir, progress=True) -> dict:
-  """PPO to the full budget, then TPO from PPO's checkpoint at the switch iteration."""
-  ppo_dir, tpo_dir = os.path.join(run_dir, "ppo"), os.path.join(run_dir, "tpo")
+class _Loop:
+  """One iteration of the host loop: the train step, its row (finite check, evaluations), the
+  log, the progress line and the once-per-phase notes (critic at the switch, TPO estimate)."""
+
+  def __init__(self, config, env, phases, ckpt_dir, start, writer, bar, primary):
+    self.config, self.phases, self.ckpt_dir, self.start = config, phases, ckpt_dir, start
+    self.writer, self.bar, self.primary = writer, bar, primary
+    self.eval_at = eval_iterations(config.num_iterations, config.num_evals)
+    self.evaluate = _make_evaluator(config, env) if self.eval_at else None
+    self.sps_start, self.steps_start = time.time(), None
+    self.ppo_rows = []  # this launch's rows up to the switch (the critic note)
+    self.eta_noted = False
+
+  def step(self, step_fn, state, it: int):
+    c, seeds = self.config, self.config.num_seeds
+    search = _uses_search(self.phases, it, c.switch_iteration)
+    tick = time.time()
+    state, metrics = step_fn(state, jnp.asarray(search))
+    metrics = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
+    seconds = time.time() - tick
+    env_steps = int(np.max(jax.device_get(state.env_steps)))
+    known = self.steps_start is not None
+    if not known:  # the first iteration includes the compile
+      self.sps_start, self.steps_start = time.time(), env_steps
+    sps = (env_steps - self.steps_start) / max(time.time() - self.sps_start, 1e-9)
+    row = {**_host_row(metrics, seeds), "train/sps": sps, "train/iteration": it + 1}
+    row["train/iteration_seconds"] = seconds
+    check_finite(row, it + 1, self.ckpt_dir)
+    if it + 1 in self.eval_at:
+      row.update(_host_row(jax.device_get(self.evaluate(state)), seeds))
+    self.writer.write(env_steps, row)
+    self._notes(row, it, search, seconds)
+    ret = row.get("train/return", float("nan"))
+    text = _postfix("tpo" if search else "ppo", env_steps, sps if known else None, ret)
+    self.bar.update(it + 1, text)
+    return state, row
+
+  def _notes(self, row: dict, it: int, search: bool, seconds: float) -> None:
+    c = self.config
+    if "ppo" in self.phases and "tpo" in self.phases and it < c.switch_iteration:
+      self.ppo_rows.append(row)  # one program switching phase: an unready critic at the switch
+      if it + 1 == c.switch_iteration and self.primary:
+        note = critic_note(critic_at_switch(self.ppo_rows, c.switch_iteration))
+        if note:
+          self.bar.write(note)
+    # The TPO phase's estimate, from its first iteration that holds no compile.
+    if search and not self.eta_noted and it > self.start and self.primary:
+      self.eta_noted = True
+      left = c.num_iterations - (it + 1)
+      if left > 0:
+        self.bar.write(tpo_eta_note(seconds, left, c))
+
+
+def pair_summary(run_dir: str, config: config_lib.Config, finals: dict | None = None) -> dict:
+  """A pair run's summary (both branches' final metrics, the switch and the critic there);
+  process 0 writes it to summary.json. `finals` {branch: metrics}, else read from the branches."""
   switch = config.switch_iteration
-  ppo_done = os.path.exists(os.path.join(ppo_dir, "final_metrics.json")) and (
-    checkpoint_lib.latest_complete(os.path.join(ppo_dir, "checkpoints")) == config.num_iterations
+  finals = finals or {}
+  summary = {}
+  for b in ("ppo", "tpo"):
+    if b not in finals:
+      with open(os.path.join(run_dir, b, run_dir_lib.FINAL)) as f:
+        finals[b] = json.load(f)
+    summary[b] = finals[b]
+  summary["switch_iteration"] = switch
+  summary["critic_explained_variance_at_switch"] = branch_critic_at_switch(
+    os.path.join(run_dir, "ppo"), switch
   )
-  if ppo_done:
-    print(f"PPO branch already complete in {ppo_dir}")
-    ppo = json.load(open(os.path.join(ppo_dir, "final_metrics.json")))
-  else:
-    resume_ppo = checkpoint_lib.latest_complete(os.path.join(ppo_dir, "checkpoints")) is not None
-    print(
-      f"PPO branch: {config.num_iterations} iterations -> {ppo_dir}"
-      + (" (resuming)" if resume_ppo else "")
-    )
-    ppo = train(
-      config, ppo_dir, ("ppo",), resume=resume_ppo, progress=progress, keep_steps=(switch,)
-    )
-  critic = branch_critic_at_switch(ppo_dir, switch)
-  note = critic_note(critic)
-  if note and _is_primary():
-    print(note)
-  resume_tpo = checkpoint_lib.latest_complete(os.path.join(tpo_dir, "checkpoints")) is not None
-  source = os.path.join(ppo_dir, "checkpoints", str(switch))
-  origin = "resuming its own checkpoint" if resume_tpo else f"from {source}"
-  print(f"TPO branch: {origin}, iterations {switch}..{config.num_iterations} -> {tpo_dir}")
-  tpo = train(
-    config,
-    tpo_dir,
-    ("tpo",),
-    restore=None if resume_tpo else source,
-    resume=resume_tpo,
-    progress=progress,
-  )
-  summary = {
-    "ppo": ppo,
-    "tpo": tpo,
-    "switch_iteration": switch,
-    "critic_explained_variance_at_switch": critic,
-  }
   if _is_primary():
-    with open(os.path.join(run_dir, "summary.json"), "w") as f:
-      json.dump(summary, f, indent=2)
+    run_dir_lib.write_json(os.path.join(run_dir, run_dir_lib.SUMMARY), summary)
   return summary
 
 
-def _checkpoint_note(run_dir: str, mode: str) -> str:
-  """Which checkpoints a run holds, in words, for the interrupted message."""
-  branches = ("ppo", "tpo") if mode == "pair" else ("",)
-  notes = []
-  for b in branches:
-    step = checkpoint_lib.latest_complete(os.path.join(run_dir, b, "checkpoints"))
-    if step is not None:
-      notes.append(f"{b + ' ' if b else ''}checkpoint {step}")
-  if not notes:
-    return "before the first checkpoint (a resume starts the run again from the beginning)"
-  return f"{' and '.join(notes)} saved in {run_dir}"
+def _write_branch_record(branch_dir: str, config: config_lib.Config, phases) -> None:
+  if _is_primary():
+    run_dir_lib.make_dirs(branch_dir)
+    run_dir_lib.write_record(branch_dir, {**config.to_dict(), "phases": list(phases)})
 
 
-def _next_steps(run_dir: str, mode: str) -> str:
-  """Where the results are and the commands to look at them, for the end of a run."""
-  rel = os.path.relpath(run_dir)
-  rel = run_dir if rel.startswith("..") else rel
-  agent = os.path.join(rel, "tpo") if mode == "pair" else rel
-  files = (
-    "ppo/ tpo/ summary.json"
-    if mode == "pair"
-    else ("config.json metrics.csv metrics.jsonl tb/ checkpoints/ final_metrics.json")
+def run_pair(config, run_dir, progress=True, abort_note=None) -> dict:
+  """PPO to the full budget, then TPO from PPO's checkpoint at the switch iteration."""
+  ppo_dir, tpo_dir = os.path.join(run_dir, "ppo"), os.path.join(run_dir, "tpo")
+  switch, end = config.switch_iteration, config.num_iterations
+  latest = lambda d: checkpoint_lib.latest_complete(os.path.join(d, "checkpoints"))
+  finals = {}
+  if run_dir_lib.branch_done(ppo_dir, end):
+    print(f"PPO branch already complete in {ppo_dir}")
+  else:
+    ppo_from = latest(ppo_dir)
+    print(
+      f"PPO branch: iterations {ppo_from or 0}..{end} -> {ppo_dir}"
+      + (f" (resuming from checkpoint {ppo_from})" if ppo_from else "")
+    )
+    _write_branch_record(ppo_dir, config, ("ppo",))
+    finals["ppo"] = train(
+      config,
+      ppo_dir,
+      ("ppo",),
+      resume=ppo_from is not None,
+      progress=progress,
+      keep_steps=(switch,),
+      abort_note=abort_note,
+    )
+  note = critic_note(branch_critic_at_switch(ppo_dir, switch))
+  if note and _is_primary():
+    print(note)
+  tpo_from = latest(tpo_dir)
+  source = os.path.join(ppo_dir, "checkpoints", str(switch))
+  origin = f"resuming its own checkpoint {tpo_from}" if tpo_from else f"from {source}"
+  print(f"TPO branch: {origin}, iterations {tpo_from or switch}..{end} -> {tpo_dir}")
+  _write_branch_record(tpo_dir, config, ("tpo",))
+  finals["tpo"] = train(
+    config,
+    tpo_dir,
+    ("tpo",),
+    restore=None if tpo_from else source,
+    resume=tpo_from is not None,
+    progress=progress,
+    abort_note=abort_note,
   )
-  return (
-    f"results: {rel}/ ({files})\n"
-    f"next:  python -m tpo_jax.evaluate {agent} --episodes 10 --render episode.html\n"
-    f"       make tensorboard RUN={rel}"
+  return pair_summary(run_dir, config, finals)
+
+
+def check_restore(path: str, config: config_lib.Config) -> str:
+  """The checkpoint --restore names, checked before anything is made: intact, of this env and
+  sizes, and before the run's end. Returns its absolute path."""
+  _, step, meta = checkpoint_lib.read_meta(path)
+  # The observation and action sizes follow from the env; train() checks them on the loaded env.
+  sizes = {k: meta.get(k) for k in ("observation_size", "action_size")}
+  checkpoint_lib.check_compatible(meta, {**_sizes_meta(config), **sizes}, path)
+  iteration = int(meta.get("iteration", step))
+  if iteration >= config.num_iterations:
+    raise config_lib.ConfigError(
+      f"--restore {path} is at iteration {iteration}, and total_steps {config.total_steps} ends "
+      f"the run at iteration {config.num_iterations}: nothing to train; pass --total_steps "
+      f"above {iteration * config.horizon} (its env steps), or an earlier checkpoint"
+    )
+  return os.path.abspath(path)
+
+
+def _start(args, config) -> run_dir_lib.Owner:
+  """Every check that needs no compile, then the run directory (made, locked) and its record.
+  Nothing is left behind by a refused start."""
+  restore = check_restore(args.restore, config) if args.restore else args.record.get("restore")
+  parallel.resolve_num_devices(config)  # more devices than there are: refused here
+  owner = run_dir_lib.prepare_shared(config, args.name, args.resume)
+  record = {**config.to_dict(), "mode": args.mode, **({"restore": restore} if restore else {})}
+  resumes = list(args.record.get("resumes", []))
+  for field, (old, new) in args.resume_changes.items():
+    print(f"resume: {field} {old} -> {new} (from the command line)")
+  if args.resume_changes:
+    changed = {f: list(v) for f, v in args.resume_changes.items()}
+    resumes.append({"time": time.strftime("%Y-%m-%d %H:%M:%S"), "changed": changed})
+  if resumes:
+    record["resumes"] = resumes
+  args.restore = restore
+  if _is_primary():  # process 0 alone writes the run's files
+    try:
+      run_dir_lib.write_record(owner.run_dir, record)  # what --resume reads back
+    except OSError:
+      owner.discard()
+      raise
+  return owner
+
+
+def _train_run(args, config, run_dir: str) -> None:
+  """The run itself, in its mode; prints the final returns."""
+  abort_note = lambda: run_dir_lib.saved_note(run_dir, args.mode, config)
+  if args.mode == "pair":
+    if args.resume and run_dir_lib.latest_iteration(run_dir) == 0:
+      print("resume: no checkpoint yet; starting the run from the beginning with its saved config")
+    summary = run_pair(config, run_dir, progress=not args.no_progress, abort_note=abort_note)
+    final = {
+      k: {m: v.get(m) for m in ("train/return", "eval/return")}
+      for k, v in summary.items()
+      if isinstance(v, dict)
+    }
+    print(json.dumps(final))
+    return
+  phases = ("ppo",) if args.mode == "ppo" else ("ppo", "tpo")
+  last = train(
+    config,
+    run_dir,
+    phases,
+    restore=args.restore,
+    resume=args.resume,
+    progress=not args.no_progress,
+    abort_note=abort_note,
   )
+  print(json.dumps({k: last.get(k) for k in ("train/return", "eval/return")}))
 
 
 def main(argv: list[str] | None = None) -> int:
   cli.silence_import_noise()
-  created = None
   # ---- checks that need no compile; nothing is created before the run is accepted ----
   try:
     args, config = parse(sys.argv[1:] if argv is None else argv)
     if args.distributed or os.environ.get("JAX_COORDINATOR_ADDRESS"):
       parallel.initialize_distributed()  # before anything else touches jax
-    run_dir = prepare_shared_run_dir(config, args.name, args.resume, create=False)
-    if args.restore:  # fail before compiling on a bad checkpoint
-      checkpoint_lib.read_meta(args.restore)
-    parallel.resolve_num_devices(config)  # more devices than there are: refused here
-    primary = _is_primary()  # process 0 alone makes the directory and writes its files
-    created = None if os.path.isdir(run_dir) or not primary else run_dir
-    if primary:
-      make_dirs(run_dir)
-    restore = os.path.abspath(args.restore) if args.restore else args.record.get("restore")
-    record = {"mode": args.mode, **({"restore": restore} if restore else {})}
-    resumes = list(args.record.get("resumes", []))
-    if args.resume_changes:
-      for field, (old, new) in args.resume_changes.items():
-        print(f"resume: {field} {old} -> {new} (from the command line)")
-      resumes.append(
-        {
-          "time": time.strftime("%Y-%m-%d %H:%M:%S"),
-          "changed": {f: list(v) for f, v in args.resume_changes.items()},
-        }
-      )
-    if resumes:
-      record["resumes"] = resumes
-    if primary:
-      with open(os.path.join(run_dir, "config.json"), "w") as f:  # what --resume reads back
-        json.dump({**config.to_dict(), **record}, f, indent=2)
+    owner = _start(args, config)
   except (config_lib.ConfigError, TrainError, checkpoint_lib.CheckpointError) as e:
-    _remove_if_empty(created)
     print(f"error: {e}", file=sys.stderr)
     return 2
   except OSError as e:
-    _remove_if_empty(created)
-    print(f"error: {e.strerror or e}: {e.filename or run_dir}", file=sys.stderr)
+    print(f"error: {e.strerror or e}: {e.filename}", file=sys.stderr)
     return 2
+  try:
+    return _run(args, config, owner.run_dir)
+  finally:
+    owner.release()
+
+
+def _run(args, config, run_dir: str) -> int:
   print(json.dumps({**config.to_dict(), "mode": args.mode, "run_dir": run_dir}))
   cli.silence_import_noise(import_mujoco=config.env in _mjx_envs())
   cli.enable_compilation_cache()
   try:
-    if args.mode == "pair":
-      if args.resume and _progress(run_dir) == 0:
-        print(
-          "resume: no checkpoint yet; starting the run from the beginning with its saved config"
-        )
-      summary = run_pair(config, run_dir, progress=not args.no_progress)
-      final = {
-        k: {m: v.get(m) for m in ("train/return", "eval/return")}
-        for k, v in summary.items()
-        if isinstance(v, dict)
-      }
-      print(json.dumps(final))
-    else:
-      phases = ("ppo",) if args.mode == "ppo" else ("ppo", "tpo")
-      last = train(
-        config,
-        run_dir,
-        phases,
-        restore=restore,
-        resume=args.resume,
-        progress=not args.no_progress,
-        record=record,
-      )
-      print(json.dumps({k: last.get(k) for k in ("train/return", "eval/return")}))
+    _train_run(args, config, run_dir)
   except KeyboardInterrupt:
-    print(
-      f"interrupted {_checkpoint_note(run_dir, args.mode)}; continue with: "
-      f"{resume_command(run_dir)}",
-      file=sys.stderr,
-    )
+    print(run_dir_lib.interrupted_note(run_dir, args.mode, config), file=sys.stderr)
     return 130
   except (TrainError, checkpoint_lib.CheckpointError, config_lib.ConfigError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 1
   except OSError as e:  # a full or read-only disk while writing metrics or events
-    print(
-      f"error: {e.strerror or e}: {e.filename or run_dir}; {_checkpoint_note(run_dir, args.mode)}",
-      file=sys.stderr,
-    )
+    note = run_dir_lib.checkpoint_note(run_dir, args.mode)
+    print(f"error: {e.strerror or e}: {e.filename or run_dir}; {note}", file=sys.stderr)
     return 1
-  print(_next_steps(run_dir, args.mode))
+  print(run_dir_lib.next_steps(run_dir, args.mode))
   return 0
 
 
 def _mjx_envs() -> tuple[str, ...]:
   return envs.MJX_ENVS
-
-
-def _remove_if_empty(path: str | None) -> None:
-  """Removes a run directory this command created, if it is still empty."""
-  if path and os.path.isdir(path) and not os.listdir(path):
-    os.rmdir(path)
 
 
 if __name__ == "__main__":
