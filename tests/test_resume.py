@@ -429,3 +429,61 @@ def test_only_known_harmless_import_noise_is_dropped():
     )
     warnings.warn("a real warning", UserWarning, stacklevel=1)
   assert [str(w.message) for w in seen] == ["a real warning"]
+
+
+# ---- issue 21: --restore is checked before anything is made; a resume names its checkpoint ------
+
+
+@pytest.mark.parametrize(
+  "flags, words",
+  [
+    (["--num_envs", "16", "--minibatch_size", "64"], "num_envs is 8 there, 16 here"),
+    (["--total_steps", str(3 * IT)], "is at iteration 3, and total_steps 192 ends the run"),
+  ],
+)
+def test_a_refused_restore_leaves_nothing(run, tmp_path, capsys, flags, words):
+  _, run_dir = run
+  new = tmp_path / "new"
+  rc, _, err = _main(
+    capsys, *SMALL, "--mode", "ppo", "--restore", str(run_dir), *flags, "--run_dir", str(new)
+  )
+  assert rc == 2 and words in err and err.count("\n") == 1, err
+  assert not os.path.exists(new)
+  if "total_steps" in flags:
+    assert "pass --total_steps above 192" in err
+
+
+def test_a_resume_says_which_checkpoint_it_continues_from(run, capsys):
+  root, _ = run
+  rc, out, err = _main(capsys, "--resume", "--name", "r", "--run_dir", str(root), "--no-progress")
+  assert rc == 0, err
+  assert "resume: continuing from checkpoint 3 (" in out
+
+
+def test_mode_tpo_keeps_its_switch_checkpoint_prints_plain_lines_and_the_tpo_estimate(
+  tmp_path, capsys
+):
+  # 4 iterations, the switch at 2; --max_to_keep 1 keeps the newest and the switch's.
+  flags = [a for a in SMALL if a != "--no-progress"]
+  rc, out, err = _main(
+    capsys,
+    *flags,
+    "--mode",
+    "tpo",
+    "--num_simulations",
+    "2",
+    "--num_actions",
+    "2",
+    "--max_to_keep",
+    "1",
+    "--total_steps",
+    str(4 * IT),
+    "--run_dir",
+    str(tmp_path),
+    "--name",
+    "t",
+  )
+  assert rc == 0, err
+  assert sorted(os.listdir(tmp_path / "t" / "checkpoints")) == ["2", "4"]
+  assert "\r" not in out and "[1/4] ppo steps=64 sps=…" in out and "[4/4] tpo" in out
+  assert "TPO phase: " in out and "for the 1 iterations left" in out

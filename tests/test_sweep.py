@@ -106,7 +106,7 @@ def test_rerun_skips_finished_runs_and_report_regenerates(tiny):
   assert _mtimes(out, "final_metrics.json") == before
 
 
-def test_killed_run_resumes_from_its_checkpoint(tiny):
+def test_killed_run_resumes_from_its_checkpoint(tiny, capsys):
   out, results = tiny
   run = results[0][0]
   tpo = os.path.join(run.run_dir, "tpo")
@@ -118,6 +118,10 @@ def test_killed_run_resumes_from_its_checkpoint(tiny):
   ppo_metrics = os.path.getmtime(os.path.join(run.run_dir, "ppo", "metrics.jsonl"))
   again = sweep.run_sweep(_tiny_spec(), out, report=False)
   assert [o for _, o in again] == ["resumed"] + ["skipped"] * 3
+  n = run.config.num_iterations  # the pair's line names the checkpoint it resumes from
+  assert f"TPO branch: resuming its own checkpoint {n - 1}, iterations {n - 1}..{n}" in (
+    capsys.readouterr().out
+  )
   assert os.path.getmtime(os.path.join(run.run_dir, "ppo", "metrics.jsonl")) == ppo_metrics
   assert sweep.run_status(run) == "done"
   # The re-run iteration is logged twice; the report keeps one row per env step.
