@@ -230,9 +230,9 @@ def main(argv: list[str] | None = None) -> int:
             "minibatch_size": config.minibatch_size,
             "num_minibatches": config.num_minibatches,
             "num_epochs": config.num_epochs,
-            "num_simulations": config.num_simulations,
-            "num_actions": config.num_actions,
-            "parallel_simulations": config.parallel_simulations,
+            "num_simulations": config.search.num_simulations,
+            "num_actions": config.search.num_actions,
+            "parallel_simulations": config.search.parallel_simulations,
             **result,
           }
         )

@@ -34,9 +34,22 @@ import time
 import jax
 import jax.numpy as jnp
 
-from tpo_jax import envs, networks, normalizer
+from tpo_jax import cli, envs, networks, normalizer
+from tpo_jax import config as config_lib
 from tpo_jax import search as search_lib
 from tpo_jax.search import SearchConfig
+from tpo_jax.search_config import SearchConfigError
+
+BENCH_SEARCH = {"temperature_mode": "greedy"}  # the played child: the most visited
+# The flags this script had before they were generated, kept for the commands in the docs.
+ALIASES = {
+  "num_simulations": ("--sims",),
+  "num_actions": ("--actions",),
+  "state_storage": ("--storage",),
+  "c_puct": ("--c-puct",),
+  "virtual_loss": ("--virtual-loss",),
+  "q_transform": ("--q-transform",),
+}
 
 
 def _ints(text: str) -> list[int]:
@@ -263,21 +276,9 @@ def main(argv=None):
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   parser.add_argument("--env", default="point", help=f"one of {', '.join(envs.ALL_ENVS)}")
   parser.add_argument("--batch", type=_ints, default=[1, 64, 256, 1024])
-  parser.add_argument("--sims", type=int, default=32)
-  parser.add_argument("--actions", type=int, default=32)
-  parser.add_argument("--parallel", type=_ints, default=[1])
-  parser.add_argument("--expand", choices=["all", "lazy"], default="all")
-  parser.add_argument("--storage", choices=["edges", "nodes"], default="edges")
-  parser.add_argument("--c-puct", type=float, default=SearchConfig.c_puct)
-  parser.add_argument("--virtual-loss", type=float, default=SearchConfig.virtual_loss)
+  parser.add_argument("--parallel", type=_ints, default=[1], help="P values, one row each")
   parser.add_argument("--repeats", type=int, default=5)
   parser.add_argument("--raw-steps", type=int, default=20)
-  parser.add_argument(
-    "--q-transform",
-    choices=["minmax", "none"],
-    default="minmax",
-    help="Q in PUCT (training's default: minmax)",
-  )
   parser.add_argument("--quality", action="store_true", help="search quality against P (point)")
   parser.add_argument(
     "--agreement",
@@ -287,19 +288,15 @@ def main(argv=None):
   parser.add_argument("--memory", action="store_true", help="tree bytes per env only (no run)")
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--out", default=None, help="write the rows as JSON here")
+  # Every search setting is a flag (SearchConfig's defaults: the ones that train), P excepted.
+  cli.add_search_flags(parser, BENCH_SEARCH, "SearchConfig's", ALIASES, ("parallel_simulations",))
   args = parser.parse_args(argv)
+  try:
+    base = SearchConfig(**cli.search_overrides(args, BENCH_SEARCH))
+  except (config_lib.ConfigError, SearchConfigError) as e:
+    parser.error(str(e))
 
   env = envs.load(args.env)
-  base = SearchConfig(
-    num_simulations=args.sims,
-    num_actions=args.actions,
-    expand=args.expand,
-    state_storage=args.storage,
-    c_puct=args.c_puct,
-    virtual_loss=args.virtual_loss,
-    temperature_mode="greedy",
-    q_transform=args.q_transform,
-  )
   rows = []
   if args.quality:
     if args.env != "point":
@@ -333,7 +330,8 @@ def main(argv=None):
       "tree_bytes_per_env",
       "compile_s",
     ]
-  print(f"device: {jax.devices()[0].device_kind}; S={args.sims} K={args.actions} env={args.env}")
+  s, k = base.num_simulations, base.num_actions
+  print(f"device: {jax.devices()[0].device_kind}; S={s} K={k} env={args.env}")
   print(_table(rows, keys))
   if args.out:
     with open(args.out, "w") as f:

@@ -23,8 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tpo_jax import agent, envs, rollout, train_step
 from tpo_jax import config as config_lib
-from tpo_jax import envs, rollout, train_step
 
 KEYS = (
   "train/return",
@@ -43,7 +43,7 @@ def _program(env_name, seeds, overrides, phases):
   nets = train_step.make_networks(c, env)
 
   def evaluate(state):
-    act = lambda k, obs, s: (nets.policy(state.params, obs)[0], {})
+    act = agent.mean_actor(nets, state.params)
     return rollout.evaluate(env, act, state.obs_stats, jax.random.PRNGKey(99), 16)["eval/return"]
 
   step = jax.jit(jax.vmap(step_fn, in_axes=(0, None)))

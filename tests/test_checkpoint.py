@@ -1,4 +1,4 @@
-"""Checkpoints: exact round trips, load_policy, clear refusals, and runs that survive SIGKILL."""
+"""Checkpoints: exact round trips, agent.load_policy, clear refusals, surviving SIGKILL."""
 
 import json
 import os
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from cli_child import ROOT, child_env
 
-from tpo_jax import checkpoint, envs, train, train_step
+from tpo_jax import agent, checkpoint, envs, train, train_step
 from tpo_jax import config as config_lib
 
 SMALL = [
@@ -86,7 +86,7 @@ def test_load_policy_from_the_directory_alone(tmp_path):
   ck = checkpoint.Checkpointer(str(tmp_path / "checkpoints"))
   ck.save(1, state, {**_meta(c, env), "config": c.to_dict()})
   ck.close()
-  policy_fn, loaded_config = checkpoint.load_policy(str(tmp_path))
+  policy_fn, loaded_config = agent.load_policy(str(tmp_path))
   assert loaded_config == c
   obs = jnp.ones((3, env.observation_size))
   nets = train_step.make_networks(c, env)
@@ -103,7 +103,7 @@ def test_load_policy_checks_the_parameter_shapes(tmp_path):
   ck.save(1, state, {**_meta(c, env), "config": {**c.to_dict(), "hidden_sizes": [32, 32]}})
   ck.close()
   with pytest.raises(checkpoint.CheckpointError, match="do not match the sizes of its config"):
-    checkpoint.load_policy(str(tmp_path))
+    agent.load_policy(str(tmp_path))
 
 
 def test_restore_refuses_missing_corrupt_and_mismatched(tmp_path):
@@ -130,8 +130,8 @@ def test_restore_refuses_missing_corrupt_and_mismatched(tmp_path):
   with pytest.raises(checkpoint.CheckpointError, match="corrupt"):
     checkpoint.restore(str(tmp_path), state, _meta(c, env))
   assert sorted(os.listdir(tmp_path / "checkpoints")) == before  # nothing deleted or overwritten
-  # Partial: a save that never committed.
-  os.remove(tmp_path / "checkpoints" / "1" / "commit_success.txt")
+  # Partial: a save that never committed (orbax leaves it under a temporary name).
+  os.rename(tmp_path / "checkpoints" / "1", tmp_path / "checkpoints" / "1.orbax-checkpoint-tmp-0")
   with pytest.raises(checkpoint.CheckpointError, match="no complete checkpoint"):
     checkpoint.read_meta(str(tmp_path))
 
@@ -154,7 +154,7 @@ def test_orbax_errors_keep_their_cause_on_one_line(tmp_path, monkeypatch):
   for items, load in (
     ({"meta"}, checkpoint.read_meta),
     ({"state"}, checkpoint.restore_raw),
-    ({"state"}, checkpoint.load_policy),
+    ({"state"}, agent.load_policy),
     ({"state"}, lambda p: checkpoint.restore(p, state, _meta(c, env))),
   ):
     broken_items.clear()

@@ -12,8 +12,9 @@ from tpo_jax.search_config import SearchConfig
 
 def test_base_is_table_2():
   c = config.make("ant")
-  assert (c.num_simulations, c.num_actions, c.c_puct, c.temperature) == (32, 32, 3.0, 5.0)
-  assert (c.dirichlet_alpha, c.dirichlet_weight) == (1.75, 0.5)
+  s = c.search
+  assert (s.num_simulations, s.num_actions, s.c_puct, s.temperature) == (32, 32, 3.0, 5.0)
+  assert (s.dirichlet_alpha, s.dirichlet_weight) == (1.75, 0.5)
   assert c.hidden_sizes == (64, 64) and c.learning_rate == 3e-4 and c.horizon == 2048
   assert (c.switch_ratio, c.clip_eps, c.num_epochs, c.minibatch_size) == (0.5, 0.2, 10, 128)
   assert (c.max_grad_norm, c.discount, c.gae_lambda) == (0.5, 0.99, 0.95)
@@ -71,12 +72,28 @@ def test_config_file_that_does_not_parse(tmp_path):
 
 
 def test_search_settings_come_from_one_place():
-  """Config.search is SearchConfig of Config's same-named fields: one source for them."""
+  """Config.search is a SearchConfig (its defaults, the ones that train); its fields are flat in
+  overrides, config.json and the command line, as before they were nested."""
   names = SearchConfig.field_names()
-  assert set(names) <= {f.name for f in dataclasses.fields(config.Config)}
-  c = config.make("point", overrides={"c_puct": 1.5, "expand": "lazy", "q_transform": "none"})
-  assert isinstance(c.search, SearchConfig)
-  assert {n: getattr(c.search, n) for n in names} == {n: getattr(c, n) for n in names}
+  assert config.BASE.search == SearchConfig() and set(names) <= set(config.FIELDS)
+  assert not set(names) & {f.name for f in dataclasses.fields(config.Config)}  # no duplicates
+  c = config.make("point", overrides={"c_puct": "1.5", "expand": "lazy", "q_transform": "none"})
+  assert (c.search.c_puct, c.search.expand, c.search.q_transform) == (1.5, "lazy", "none")
+  flat = c.to_dict()
+  assert "search" not in flat and set(flat) == set(config.FIELDS) and flat["c_puct"] == 1.5
+  assert config.from_dict(json.loads(json.dumps(flat))) == c  # config.json round trip
+  assert c.discount == c.search.discount == 0.99
+  _, parsed = train_cli.parse(["--env", "point", "--num_simulations", "8", "--discount", "0.9"])
+  assert (parsed.search.num_simulations, parsed.discount) == (8, 0.9)
+
+
+def test_one_rule_per_range():
+  """discount's range is one rule, (0, 1], for training and the search alike."""
+  for bad in (0.0, 1.5):
+    with pytest.raises(config.ConfigError, match=r"discount must be in \(0, 1\]"):
+      config.make("point", overrides={"discount": bad})
+    with pytest.raises(ValueError, match=r"discount must be in \(0, 1\]"):
+      SearchConfig(discount=bad)
 
 
 def test_bad_search_setting_is_one_line_and_creates_nothing(tmp_path, capsys):
@@ -120,18 +137,17 @@ NEGATIVE_ALLOWED: tuple[str, ...] = ()
 
 def test_every_numeric_field_is_range_checked():
   unchecked = []
-  for field in dataclasses.fields(config.Config):
-    value = getattr(config.BASE, field.name)
+  for name, value in config.BASE.to_dict().items():
     if isinstance(value, bool) or not isinstance(value, (int, float, tuple)):
       continue
-    if field.name in NEGATIVE_ALLOWED:
+    if name in NEGATIVE_ALLOWED:
       continue
     bad = (-1,) if isinstance(value, tuple) else -1
     try:
-      config.make("point", overrides={field.name: bad})
+      config.make("point", overrides={name: bad})
     except config.ConfigError:
       continue
-    unchecked.append(field.name)
+    unchecked.append(name)
   assert unchecked == []
 
 
@@ -154,7 +170,7 @@ def test_negative_numbers_parse_in_both_forms(argv):
 
 def test_help_gives_each_flag_its_meaning_and_shows_presets_envs_and_modes():
   parser = train_cli.build_parser()
-  fields = {f.name for f in dataclasses.fields(config.Config)} - {"env", "preset"}
+  fields = set(config.FIELDS) - {"env", "preset"}
   helps = {a.dest: a.help for a in parser._actions if a.dest in fields}
   assert set(helps) == fields
   for name, text in helps.items():

@@ -17,7 +17,7 @@ import jax
 import numpy as np
 import pytest
 
-from tpo_jax import checkpoint, envs, evaluate, normalizer, render, rollout, train
+from tpo_jax import agent, checkpoint, envs, evaluate, normalizer, render, rollout, search, train
 from tpo_jax import config as config_lib
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -72,8 +72,8 @@ def test_both_modes_write_the_statistics(point_run, tmp_path, capsys):
   search = report["search_config"]
   assert (search["num_simulations"], search["num_actions"]) == (4, 4)
   assert (search["temperature_mode"], search["dirichlet_weight"]) == ("greedy", 0.0)
-  # The policy actor is exactly checkpoint.load_policy's mean, on rollout.evaluate's episodes.
-  policy_fn, config = checkpoint.load_policy(point_run)
+  # The policy actor is exactly agent.load_policy's mean, on rollout.evaluate's episodes.
+  policy_fn, config = agent.load_policy(point_run)
   env = envs.load("point", config.episode_length)
   expected = rollout.evaluate(
     env,
@@ -122,8 +122,10 @@ def test_training_and_cli_evaluation_share_one_loop_that_ends_on_broken_physics(
 
 
 def test_search_overrides_and_improves_on_the_policy_mean(point_run, tmp_path, capsys):
-  # After 3 PPO iterations the mean barely moves the point (about -16 a 50-step episode); a
-  # search of 16 simulations over 8 sampled actions, scored by the real rewards, steers it home.
+  # The flags override the saved S and K. The search ranks children by r + gamma v(s') at
+  # training's reward scale, so it needs a critic: on the 3-iteration point run it need not beat
+  # the mean; on the saved pendulum PPO checkpoint (a critic that explains most of the return's
+  # variance) 16 simulations over 8 sampled actions do (-209 against -259 on these 8 episodes).
   path = tmp_path / "results.json"
   rc, _, _ = _main(
     [
@@ -148,7 +150,40 @@ def test_search_overrides_and_improves_on_the_policy_mean(point_run, tmp_path, c
     8,
   )
   assert len(report["search"]["returns"]) == 8
-  assert report["search"]["return_mean"] > report["policy"]["return_mean"] + 2.0, report
+  pendulum = os.path.join(os.path.dirname(__file__), "data", "pendulum_ppo")
+  flags = ["--episodes", 8, "--num_simulations", 16, "--num_actions", 8, "--out", path]
+  rc, _, _ = _main([pendulum, *flags], capsys)
+  assert rc == 0
+  report = json.loads(path.read_text())
+  assert report["search"]["return_mean"] > report["policy"]["return_mean"] + 20.0, report
+
+
+def test_the_cli_search_plays_at_trainings_reward_scale(point_run, tmp_path, capsys, monkeypatch):
+  """The search scores children with rewards at the running scale training's search used (1 / std
+  of the return, the checkpoint's reward_stats), so Q is in the value function's units."""
+  real, scales = search.make_search_fn, []
+
+  def recording(env, networks, config):
+    search_fn = real(env, networks, config)
+
+    def recorded(params, obs_stats, root, key, reward_scale=1.0):
+      scales.append(float(reward_scale))
+      return search_fn(params, obs_stats, root, key, reward_scale)
+
+    return recorded
+
+  monkeypatch.setattr(search, "make_search_fn", recording)
+  rc, _, _ = _main(
+    [point_run, "--episodes", 2, "--mode", "search", "--out", tmp_path / "r.json"], capsys
+  )
+  assert rc == 0 and scales
+  raw, _ = checkpoint.restore_raw(point_run)
+  returns = raw["reward_stats"]["returns"]
+  stats = normalizer.RunningStats(returns["count"], returns["mean"], returns["m2"])
+  training = 1.0 / float(stats.std[0])
+  assert abs(training - 1.0) > 0.05  # the test means something: the scale is not 1
+  assert scales == pytest.approx([training] * len(scales), rel=1e-6)
+  assert agent.load_agent(point_run).reward_scale == pytest.approx(training, rel=1e-6)
 
 
 def test_missing_or_corrupt_checkpoint_is_one_line_and_exit_2(point_run, tmp_path, capsys):

@@ -235,13 +235,13 @@ def test_checkpoint_restores_across_device_counts(four_devices):
 
 
 def test_a_four_device_checkpoint_loads_without_a_target_on_one_device(four_devices):
-  """evaluate's path (checkpoint.load_policy) on this 1-device process: orbax refuses a checkpoint
+  """evaluate's path (agent.load_policy) on this 1-device process: orbax refuses a checkpoint
   of another topology unless given a target, which restore_raw builds from the saved shapes."""
-  from tpo_jax import checkpoint
+  from tpo_jax import agent
 
   assert jax.device_count() == 1
-  four, _ = checkpoint.load_policy(os.path.join(four_devices["out_dir"], f"devices{NUM_DEVICES}"))
-  one, _ = checkpoint.load_policy(os.path.join(four_devices["out_dir"], "devices1"))
+  four, _ = agent.load_policy(os.path.join(four_devices["out_dir"], f"devices{NUM_DEVICES}"))
+  one, _ = agent.load_policy(os.path.join(four_devices["out_dir"], "devices1"))
   obs = np.linspace(-2.0, 2.0, 8, dtype=np.float32).reshape(4, 2)
   np.testing.assert_allclose(four(obs), one(obs), rtol=1e-4, atol=1e-5)
 

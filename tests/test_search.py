@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from tests import reference_mcts
+from tpo_jax import config as config_lib
 from tpo_jax import envs, networks, normalizer, search_config
 from tpo_jax import search as search_lib
 from tpo_jax import tree as tree_lib
@@ -124,10 +125,17 @@ def check_invariants(tree: Tree, num_simulations: int) -> None:
 # ------------------------------------------------------------------------------------------------
 # 1. Agreement with the NumPy reference (and the invariants of the same trees).
 
+
+def paper_literal(**settings) -> SearchConfig:
+  """The paper's literal reading (raw Q in PUCT, sigma_TS of the visits), what the NumPy
+  reference implements; every other test here runs SearchConfig's defaults, the ones that train."""
+  return SearchConfig(**search_config.PAPER_LITERAL, **settings)
+
+
 REFERENCE_CONFIGS = {
-  "all-edges-density-noise": SearchConfig(num_simulations=16, num_actions=8, temperature=0),
+  "all-edges-density-noise": paper_literal(num_simulations=16, num_actions=8, temperature=0),
   # Also the S = 16 point of the concentration test.
-  "all-nodes-uniform": SearchConfig(
+  "all-nodes-uniform": paper_literal(
     num_simulations=16,
     num_actions=8,
     state_storage="nodes",
@@ -136,7 +144,7 @@ REFERENCE_CONFIGS = {
     dirichlet_weight=0.0,
     temperature=0,
   ),
-  "lazy-density": SearchConfig(
+  "lazy-density": paper_literal(
     num_simulations=24,
     num_actions=4,
     expand="lazy",
@@ -150,7 +158,7 @@ REFERENCE_CONFIGS = {
 
 @pytest.mark.parametrize("name", REFERENCE_CONFIGS)
 @pytest.mark.parametrize("where", ["random", "edges"])
-def test_matches_numpy_reference(name, where):
+def test_paper_literal_search_matches_numpy_reference(name, where):
   config = REFERENCE_CONFIGS[name]
   roots = make_roots(3) if where == "random" else edge_roots()
   out = run(config, roots, seed=7)
@@ -391,8 +399,11 @@ def test_every_named_variant_is_a_function():
     assert v.q_transform is tree_lib.q_minmax and v.priors is search_lib.uniform_priors
 
 
-def test_config_defaults_are_table_2():
+def test_config_defaults_are_table_2_and_train():
+  """Table 2's numbers, with the Q transform and sigma_TS that train (the base Config's search)."""
   c = SearchConfig()
+  assert c == config_lib.BASE.search and (c.q_transform, c.sigma_target) == ("minmax", "policy")
+  assert dataclasses.replace(c, **search_config.PAPER_LITERAL).q_transform == "none"
   assert (c.num_simulations, c.num_actions, c.c_puct) == (32, 32, 3.0)
   assert (c.dirichlet_alpha, c.dirichlet_weight, c.discount, c.temperature) == (1.75, 0.5, 0.99, 5)
   assert (c.prior, c.expand, c.parallel_simulations, c.temperature_mode) == (

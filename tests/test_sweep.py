@@ -198,7 +198,12 @@ def test_table3_spec_is_the_paper_setup():
   assert spec.seeds == (0, 1, 2, 3, 4) and spec.mode == "pair"
   runs = sweep.plan(spec, "unused")
   assert {
-    (r.config.total_steps, r.config.switch_ratio, r.config.num_actions, r.config.num_simulations)
+    (
+      r.config.total_steps,
+      r.config.switch_ratio,
+      r.config.search.num_actions,
+      r.config.search.num_simulations,
+    )
     for r in runs
   } == {(4_000_000, 0.5, 32, 32)}
 

@@ -18,7 +18,6 @@ previous one.
 
 from __future__ import annotations
 
-import dataclasses
 import gc
 import json
 import logging
@@ -35,8 +34,6 @@ import orbax.checkpoint as ocp
 from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
 
 from tpo_jax import config as config_lib
-from tpo_jax import networks as networks_lib
-from tpo_jax import normalizer
 
 FORMAT_VERSION = 1
 MANIFEST = "files.json"  # beside state/ and meta/ in each step folder
@@ -47,9 +44,8 @@ class CheckpointError(RuntimeError):
 
 
 def _is_step_dir(path: str) -> bool:
-  return os.path.isdir(os.path.join(path, "state")) or os.path.isfile(
-    os.path.join(path, "_CHECKPOINT_METADATA")
-  )
+  """A step's folder holds this module's `state` item (orbax's own files are not read)."""
+  return os.path.isdir(os.path.join(path, "state"))
 
 
 def resolve(path: str) -> tuple[str, int]:
@@ -65,36 +61,37 @@ def resolve(path: str) -> tuple[str, int]:
   directory = (
     os.path.join(path, "checkpoints") if os.path.isdir(os.path.join(path, "checkpoints")) else path
   )
-  steps = _complete_steps(directory)
-  if not steps:
+  step = latest_complete(directory)
+  if step is None:
     raise CheckpointError(f"no complete checkpoint under {path}")
-  return directory, max(steps)
+  return directory, step
 
 
-def _complete_steps(directory: str) -> list[int]:
+def complete_steps(directory: str) -> list[int]:
+  """The steps orbax has finalised under a checkpoints folder (`all_steps`), oldest first."""
   if not os.path.isdir(directory):
     return []
-  return sorted(
-    int(n)
-    for n in os.listdir(directory)
-    if n.isdigit() and os.path.isfile(os.path.join(directory, n, "commit_success.txt"))
-  )
+  manager = ocp.CheckpointManager(directory)
+  try:
+    return sorted(manager.all_steps())
+  finally:
+    manager.close()
 
 
 def latest_complete(directory: str) -> int | None:
   """The newest fully written step under a checkpoints folder, or None."""
-  steps = _complete_steps(directory)
-  return max(steps) if steps else None
+  steps = complete_steps(directory)
+  return steps[-1] if steps else None
 
 
 def _clean_temporaries(directory: str) -> None:
-  """Removes folders an interrupted save left behind (orbax names them *.orbax-checkpoint-tmp*)."""
+  """Removes the folders an interrupted save left behind (orbax's `cleanup_tmp_directories`)."""
   if not os.path.isdir(directory):
     return
-  for name in os.listdir(directory):
-    full = os.path.join(directory, name)
-    if "tmp" in name and os.path.isdir(full):
-      shutil.rmtree(full, ignore_errors=True)
+  options = ocp.CheckpointManagerOptions(create=False, cleanup_tmp_directories=True)
+  manager = ocp.CheckpointManager(directory, options=options)
+  manager.wait_until_finished()  # the clean-up runs in the background until waited on
+  manager.close()
 
 
 def _fill_empty(x):
@@ -107,16 +104,19 @@ class Checkpointer:
 
   def __init__(self, directory: str, max_to_keep: int = 3, keep_steps: tuple[int, ...] = ()):
     self.directory = os.path.abspath(directory)
-    if jax.process_index() == 0:  # one process of a multi-process run tidies the shared folder
-      _clean_temporaries(self.directory)
     # Keep the latest `max_to_keep`, plus named steps forever (the PPO checkpoint at the switch).
     policy = pp.AnyPreservationPolicy(
       [pp.LatestN(max_to_keep)] + ([pp.CustomSteps(list(keep_steps))] if keep_steps else [])
     )
+    # Temporaries an interrupted save left behind are removed on open (by the primary process).
     options = ocp.CheckpointManagerOptions(
-      create=True, enable_async_checkpointing=False, preservation_policy=policy
+      create=True,
+      enable_async_checkpointing=False,
+      preservation_policy=policy,
+      cleanup_tmp_directories=True,
     )
     self._manager = ocp.CheckpointManager(self.directory, options=options)
+    self._manager.wait_until_finished()
 
   def save(self, step: int, state: Any, meta: dict) -> None:
     """Saves `step`; on any failure (e.g. a full disk) removes what it wrote and raises
@@ -200,11 +200,9 @@ def write_manifest(step_dir: str) -> None:
 
 
 def verify(step_dir: str) -> None:
-  """Raises CheckpointError (one line) if a step is incomplete or its files differ from what was
-  saved. Reads only files, never orbax: nothing is compiled and no array is built. Steps saved
-  before manifests existed are checked for completeness only."""
-  if not os.path.isfile(os.path.join(step_dir, "commit_success.txt")):
-    raise CheckpointError(f"checkpoint {step_dir} is incomplete (its save never finished)")
+  """Raises CheckpointError (one line) if a step's files differ from what was saved. Reads only
+  files, never orbax: nothing is compiled and no array is built. Steps saved before manifests
+  existed are not checked."""
   path = os.path.join(step_dir, MANIFEST)
   if not os.path.exists(path):
     return
@@ -233,7 +231,7 @@ def verify(step_dir: str) -> None:
 def newest_intact(directory: str) -> tuple[int | None, list[tuple[int, str]]]:
   """(newest step that passes `verify` and whose metadata reads, [(newer damaged step, why)])."""
   damaged = []
-  for step in reversed(_complete_steps(directory)):
+  for step in reversed(complete_steps(directory)):
     try:
       read_meta(os.path.join(directory, str(step)))
       return step, damaged
@@ -257,11 +255,13 @@ def set_aside(directory: str, step: int) -> str:
 def read_meta(path: str) -> tuple[str, int, dict]:
   """(checkpoints_dir, step, meta) of the checkpoint at `path`; clear errors when unusable.
 
-  Verifies the step's files against its manifest first (`verify`), so that a damaged
-  checkpoint is reported here, in one line, before anything is compiled.
+  Checks that orbax finalised the step and verifies its files against its manifest (`verify`),
+  so that a damaged checkpoint is reported here, in one line, before anything is compiled.
   """
   directory, step = resolve(path)
   step_dir = os.path.join(directory, str(step))
+  if step not in complete_steps(directory):
+    raise CheckpointError(f"checkpoint {step_dir} is incomplete (its save never finished)")
   verify(step_dir)
   try:
     manager = ocp.CheckpointManager(directory)
@@ -276,9 +276,22 @@ def read_meta(path: str) -> tuple[str, int, dict]:
   return directory, step, meta
 
 
+def expected_meta(config: config_lib.Config, env) -> dict:
+  """What a checkpoint must match to continue `config` on `env`: the compatibility keys, listed
+  here only (saved in every step's meta, compared by `check_compatible`)."""
+  return {
+    "env": config.env,
+    "observation_size": env.observation_size,
+    "action_size": env.action_size,
+    "hidden_sizes": list(config.hidden_sizes),
+    "num_envs": config.num_envs,
+    "num_seeds": config.num_seeds,
+  }
+
+
 def check_compatible(meta: dict, expected: dict, path: str) -> None:
-  """Refuses a checkpoint whose env or network/observation sizes differ from `expected`."""
-  for key in ("env", "observation_size", "action_size", "hidden_sizes", "num_envs", "num_seeds"):
+  """Refuses a checkpoint whose values of `expected`'s keys (`expected_meta`) differ."""
+  for key in expected:
     saved, want = meta.get(key), expected.get(key)
     if isinstance(saved, list):
       saved = tuple(saved)
@@ -329,14 +342,18 @@ def _check_shapes(restored: Any, target: Any, where: str) -> None:
     )
 
 
-def restore_raw(path: str) -> tuple[dict, dict]:
+def restore_raw(path: str, meta: dict | None = None) -> tuple[dict, dict]:
   """The saved state as nested dicts of arrays (no target needed), and its meta.
 
   Every array comes back on this process's first device, whatever the device count of the run
   that saved it (orbax refuses a checkpoint saved on another topology without a target, so the
-  target is built from the saved shapes and dtypes).
+  target is built from the saved shapes and dtypes). `meta`: what `read_meta(path)` returned
+  already (the step is then not verified a second time).
   """
-  directory, step, meta = read_meta(path)
+  if meta is None:
+    directory, step, meta = read_meta(path)
+  else:
+    directory, step = resolve(path)
   try:
     manager = ocp.CheckpointManager(
       directory,
@@ -354,79 +371,3 @@ def restore_raw(path: str) -> tuple[dict, dict]:
   except Exception as e:
     raise CheckpointError(f"checkpoint {directory}/{step} is corrupt ({_reason(e)})") from None
   return state, meta
-
-
-@dataclasses.dataclass(frozen=True)
-class Agent:
-  """A trained agent rebuilt from one checkpoint."""
-
-  config: config_lib.Config
-  networks: networks_lib.Networks
-  params: networks_lib.Params
-  obs_stats: normalizer.RunningStats
-  meta: dict  # the checkpoint's metadata
-  checkpoint: str  # the step's folder
-  step: int
-
-
-def load_agent(path: str) -> Agent:
-  """Rebuilds config, networks, parameters and normaliser from a run, checkpoints or step folder.
-
-  The one checkpoint -> agent loader (`load_policy` and the evaluate CLI). Raises CheckpointError
-  (one line) for anything unusable: missing, incomplete, corrupt, or not holding a policy of the
-  sizes its config names. A vmapped-seeds run gives its first seed.
-  """
-  directory, step, _ = read_meta(path)
-  where = os.path.join(directory, str(step))
-  raw, meta = restore_raw(where)
-  try:
-    config = config_lib.from_dict(meta["config"])
-  except (KeyError, TypeError):
-    raise CheckpointError(f"checkpoint {where} holds no config") from None
-  except config_lib.ConfigError as e:
-    raise CheckpointError(f"checkpoint {where} has an unusable config: {e}") from None
-  try:
-    sizes = int(meta["observation_size"]), int(meta["action_size"])
-    params = networks_lib.Params(policy=raw["params"]["policy"], value=raw["params"]["value"])
-    stats = normalizer.RunningStats(**raw["obs_stats"])
-  except (KeyError, TypeError, ValueError):
-    raise CheckpointError(
-      f"checkpoint {where} holds no policy (parameters, normaliser or sizes missing)"
-    ) from None
-  networks = networks_lib.make_networks(*sizes, config.hidden_sizes, config.init_std)
-  if config.num_seeds > 1:  # a vmapped-seeds run: take the first seed
-    params, stats = jax.tree.map(lambda x: x[0], (params, stats))
-  expected = jax.eval_shape(networks.init, jax.random.PRNGKey(0))
-  shapes = lambda tree: sorted(
-    (jax.tree_util.keystr(k), np.shape(x)) for k, x in jax.tree_util.tree_leaves_with_path(tree)
-  )
-  if shapes(expected) != shapes(params):
-    raise CheckpointError(
-      f"checkpoint {where}: its network parameters do not match the sizes of its config"
-    )
-  return Agent(config, networks, params, stats, meta, where, step)
-
-
-def make_policy(agent: Agent, deterministic: bool = True):
-  """policy_fn(obs [..., O], key=None) -> action [..., A]: brax's make_inference_fn.
-
-  The mean (or, not `deterministic`, a sample: it needs a key) of the Gaussian policy on the
-  observation normalised with the saved statistics, in the normalised action box.
-  """
-
-  def policy_fn(obs, key=None):
-    mean, std = agent.networks.policy(agent.params, normalizer.normalize(agent.obs_stats, obs))
-    if deterministic:
-      return mean
-    return networks_lib.sample_action(key, mean, std)
-
-  return policy_fn
-
-
-def load_policy(path: str, deterministic: bool = True):
-  """Rebuilds a policy from a checkpoint directory alone (its saved config names the sizes).
-
-  Returns (policy_fn, config): `make_policy` of `load_agent(path)`.
-  """
-  agent = load_agent(path)
-  return make_policy(agent, deterministic), agent.config

@@ -2,8 +2,9 @@
 
 - `Parser`: argparse with one-line errors, and negative numbers that parse as values in both
   `--learning_rate -1e-3` and `--learning_rate=-1e-3` (argparse alone takes `-1e-3` for a flag).
-- `add_config_flags`: one flag per `Config` field, each with its meaning, its valid values and
-  the preset values that differ from the paper's base.
+- `add_config_flags`: one flag per setting (`config.FIELDS`), each with its meaning, its valid
+  values (both declared beside the field, settings.py) and the preset values that differ from
+  the paper's base; `add_search_flags`, the search's alone (evaluate, bench_search).
 - `enable_compilation_cache`: one persistent XLA cache for every command.
 - `silence_import_noise`: drops the import messages known to be harmless (MuJoCo's optional
   Warp backend not installed, brax's maintenance notice) and nothing else.
@@ -24,6 +25,8 @@ import warnings
 import jax
 
 from tpo_jax import config as config_lib
+from tpo_jax import settings
+from tpo_jax.search_config import SearchConfig
 
 # ------------------------------------------------------------------------------------------------
 # Parser.
@@ -83,63 +86,6 @@ class Parser(argparse.ArgumentParser):
 # ------------------------------------------------------------------------------------------------
 # Config flags and their help.
 
-# Meaning and valid values of each Config field, for --help. A field missing here falls back to
-# the comment beside it in config.py.
-FIELD_HELP: dict[str, str] = {
-  "seed": "random seed of the run, an integer >= 0",
-  "num_seeds": "seeds trained side by side in one vmapped program (seed, seed+1, ...), >= 1",
-  "total_steps": "env steps per seed, both phases together, > 0 (accepts 4e6)",
-  "num_envs": "parallel envs B; the horizon T is num_envs * unroll_length, > 0",
-  "unroll_length": "steps each env plays per iteration, > 0",
-  "episode_length": "time limit of an episode, in env steps, > 0",
-  "num_epochs": "SGD passes over each iteration's T transitions, > 0",
-  "minibatch_size": "transitions per SGD step; must divide the horizon T",
-  "learning_rate": "Adam step size, > 0",
-  "max_grad_norm": "global gradient-norm clip, > 0",
-  "clip_eps": "PPO's ratio clip epsilon, > 0",
-  "discount": "gamma, in (0, 1]",
-  "gae_lambda": "GAE lambda, in [0, 1]",
-  "value_coef": "c1 = c3, weight of the value loss, >= 0",
-  "normalize_advantages": "standardise advantages per minibatch: true or false",
-  "hidden_sizes": "hidden layer widths of both MLPs, e.g. 64,64",
-  "init_std": "initial policy standard deviation, > 0",
-  "switch_ratio": "rho: the first rho*N iterations are PPO, the rest TPO, in [0, 1]",
-  "sigma_coef": "c2, weight of the sigma term of Eq. (8), >= 0",
-  "log_sigma_loss": "Eq. (8) on log sigma instead of sigma: true or false",
-  "replay_iterations": "M, past TPO iterations replayed beside the current one, >= 0",
-  "num_simulations": "S, simulations per decision of the tree search, >= 1",
-  "num_actions": "K, children sampled per node, >= 1",
-  "c_puct": "exploration constant of PUCT (Eq. 1), >= 0",
-  "dirichlet_alpha": "root noise Dir(alpha), > 0",
-  "dirichlet_weight": "omega, weight of the root noise, in [0, 1]",
-  "temperature": "tau: a visit-count threshold (threshold mode, >= 0) or a softmax "
-  "temperature (softmax mode, > 0)",
-  "temperature_mode": "how the played action is picked from the visits: threshold, softmax "
-  "or greedy",
-  "prior": "root and node priors: density (softmax of log pi) or uniform",
-  "expand": "all (step the K children at expansion) or lazy (step an edge when entered)",
-  "state_storage": "edges (keep children states) or nodes (keep node states only)",
-  "parallel_simulations": "P leaves per search round (virtual loss); must divide S; 1 is "
-  "paper-exact",
-  "virtual_loss": "pending visits per in-flight simulation (P > 1 only), >= 0",
-  "num_devices": "devices to split the env batch over, >= 0 (0: all local devices)",
-  "num_evals": "deterministic evaluations, evenly spaced, the last at the end, >= 0",
-  "num_eval_envs": "episodes per evaluation, > 0",
-  "checkpoint_every": "iterations between checkpoints, > 0 (the switch and the end always save)",
-  "max_to_keep": "checkpoints kept (the newest ones, plus the switch point's), > 0",
-  "run_dir": "folder that holds the runs",
-}
-
-
-def _field_comments() -> dict[str, str]:
-  """`name: type = value  # comment` lines of config.py's Config, as {name: comment}."""
-  try:
-    with open(config_lib.__file__) as f:
-      source = f.read()
-  except OSError:
-    return {}
-  return dict(re.findall(r"^  (\w+): [^=\n]+= [^#\n]*#\s*(.+)$", source, flags=re.M))
-
 
 def _show(value) -> str:
   if isinstance(value, tuple):
@@ -147,11 +93,11 @@ def _show(value) -> str:
   return str(value).lower() if isinstance(value, bool) else str(value)
 
 
-def field_help(name: str, comments: dict[str, str] | None = None) -> str:
-  """`meaning (paper: X; fast: Y; smoke: Z)`, with presets shown only where they differ."""
-  comments = _field_comments() if comments is None else comments
-  meaning = FIELD_HELP.get(name) or comments.get(name) or name.replace("_", " ")
-  base = getattr(config_lib.BASE, name)
+def field_help(name: str) -> str:
+  """`meaning, range (default X; fast: Y; smoke: Z)`: the field's own declaration (settings.py),
+  with presets shown only where they differ."""
+  meaning = settings.meaning(config_lib.FIELDS[name])
+  base = config_lib.BASE.get(name)
   values = [f"default {_show(base)}"]
   for preset, diff in config_lib.PRESETS.items():
     if name in diff and diff[name] != base:
@@ -167,19 +113,52 @@ def field_help(name: str, comments: dict[str, str] | None = None) -> str:
   return f"{meaning} ({'; '.join(values)})".replace("%", "%%")
 
 
+def _metavar(name: str) -> str:
+  kind = type(config_lib.FIELDS[name].default)
+  return {bool: "BOOL", int: "INT", float: "FLOAT", tuple: "INTS"}.get(kind, "TEXT")
+
+
 def add_config_flags(parser: argparse.ArgumentParser, skip: tuple[str, ...] = ()) -> None:
-  """One `--<field>` per Config field (default None: not given), with its help."""
-  comments = _field_comments()
+  """One `--<field>` per setting (`config.FIELDS`; default None: not given), with its help."""
   group = parser.add_argument_group("config fields (override the preset; see tpo_jax/config.py)")
-  for field in dataclasses.fields(config_lib.Config):
+  for name in config_lib.FIELDS:
+    if name in skip:
+      continue
+    flags = [f"--{name}"] + (["--lr"] if name == "learning_rate" else [])
+    group.add_argument(
+      *flags, dest=name, default=None, metavar=_metavar(name), help=field_help(name)
+    )
+
+
+def add_search_flags(
+  parser: argparse.ArgumentParser,
+  defaults: dict[str, str],
+  otherwise: str,
+  aliases: dict[str, tuple[str, ...]] | None = None,
+  skip: tuple[str, ...] = (),
+) -> None:
+  """One `--<field>` per SearchConfig field (default None: not given); `search_overrides` reads
+  them. `defaults` are the values taken when a flag is not given, `otherwise` names the rest's
+  (e.g. "the saved config's"); `aliases` adds option strings (a script's older flag names);
+  `skip` leaves fields out."""
+  group = parser.add_argument_group(f"search settings (default: {otherwise})")
+  for field in dataclasses.fields(SearchConfig):
     if field.name in skip:
       continue
-    flags = [f"--{field.name}"] + (["--lr"] if field.name == "learning_rate" else [])
-    kind = type(getattr(config_lib.BASE, field.name))
-    metavar = {bool: "BOOL", int: "INT", float: "FLOAT", tuple: "INTS"}.get(kind, "TEXT")
+    flags = [f"--{field.name}", *(aliases or {}).get(field.name, ())]
+    given = f" (default {_show(defaults[field.name])})" if field.name in defaults else ""
+    text = f"{settings.meaning(field)}{given}".replace("%", "%%")
     group.add_argument(
-      *flags, dest=field.name, default=None, metavar=metavar, help=field_help(field.name, comments)
+      *flags, dest=field.name, default=None, metavar=_metavar(field.name), help=text
     )
+
+
+def search_overrides(args: argparse.Namespace, defaults: dict[str, str]) -> dict[str, object]:
+  """{field: value} of the search flags given (`add_search_flags`), over `defaults`; values
+  coerced to each field's type (ConfigError, one line, for one that is not)."""
+  names = SearchConfig.field_names()
+  given = {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
+  return {n: config_lib.coerce(n, v) for n, v in {**defaults, **given}.items()}
 
 
 def presets_text() -> str:

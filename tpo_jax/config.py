@@ -4,7 +4,9 @@
 
 Resolution order: `BASE` (Table 2) <- preset <- per-env diff (of that preset) <- overrides.
 Derived sizes (iterations, minibatches per epoch, the switch iteration) are properties, never
-written back. `validate` checks ranges and divisibility and raises `ConfigError` with one line
+written back. Settings are flat everywhere outside this module (`FIELDS`): overrides, presets,
+config.json and the command line name `num_simulations`, which lives in `Config.search`.
+`validate` checks each field's declared range, divisibility and raises `ConfigError` with one line
 that names the field and the valid choices; it runs before anything is compiled.
 """
 
@@ -15,8 +17,9 @@ import json
 import math
 from typing import Any
 
-from tpo_jax import envs
+from tpo_jax import envs, settings
 from tpo_jax.search_config import SearchConfig, SearchConfigError
+from tpo_jax.settings import at_least, positive, setting, within
 
 
 class ConfigError(ValueError):
@@ -25,60 +28,80 @@ class ConfigError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class Config:
+  """A run's settings. Each field's meaning and range are declared beside it (settings.py); the
+  tree search's are `search`'s own (SearchConfig), flat on the command line, in config.json and
+  in `FIELDS` (`num_simulations`, never `search.num_simulations`)."""
+
   # What to train.
-  env: str = "ant"
-  preset: str = "paper"
-  seed: int = 0
-  num_seeds: int = 1  # seeds vmapped in one program
-  total_steps: int = 4_000_000  # env steps per seed, both phases together
+  env: str = setting("ant", "the task (tpo_jax/envs.py)")
+  preset: str = setting("paper", "the preset the config starts from")
+  seed: int = setting(0, "random seed of the run", at_least(0))
+  num_seeds: int = setting(
+    1, "seeds trained side by side in one vmapped program (seed, seed+1, ...)", positive()
+  )
+  total_steps: int = setting(
+    4_000_000, "env steps per seed, both phases together (accepts 4e6)", positive()
+  )
   # Rollout: the paper's horizon T is num_envs * unroll_length transitions per iteration.
-  num_envs: int = 128
-  unroll_length: int = 16
-  episode_length: int = 1000
+  num_envs: int = setting(
+    128, "parallel envs B; the horizon T is num_envs * unroll_length", positive()
+  )
+  unroll_length: int = setting(16, "steps each env plays per iteration", positive())
+  episode_length: int = setting(1000, "time limit of an episode, in env steps", positive())
   # Optimisation (Table 2).
-  num_epochs: int = 10
-  minibatch_size: int = 128
-  learning_rate: float = 3e-4
-  max_grad_norm: float = 0.5
-  clip_eps: float = 0.2
-  discount: float = 0.99
-  gae_lambda: float = 0.95
-  value_coef: float = 0.5  # c1 = c3; only scales the value gradient before the global clip
-  normalize_advantages: bool = True
-  normalize_rewards: bool = True  # divide rewards by the running std of the return (VecNormalize)
-  reward_clip: float = 10.0  # |scaled reward| bound when normalize_rewards
-  hidden_sizes: tuple[int, ...] = (64, 64)
-  init_std: float = 1.0
+  num_epochs: int = setting(10, "SGD passes over each iteration's T transitions", positive())
+  minibatch_size: int = setting(
+    128, "transitions per SGD step; must divide the horizon T", positive()
+  )
+  learning_rate: float = setting(3e-4, "Adam step size", positive())
+  max_grad_norm: float = setting(0.5, "global gradient-norm clip", positive())
+  clip_eps: float = setting(0.2, "PPO's ratio clip epsilon", positive(), "PPO's epsilon")
+  gae_lambda: float = setting(0.95, "GAE lambda", within(0, 1))
+  value_coef: float = setting(
+    0.5,
+    "c1 = c3, weight of the value loss (scales the value gradient before the global clip)",
+    at_least(0),
+    "c1",
+  )
+  normalize_advantages: bool = setting(True, "standardise advantages per minibatch")
+  normalize_rewards: bool = setting(
+    True, "divide rewards by the running std of the return (VecNormalize)"
+  )
+  reward_clip: float = setting(10.0, "|scaled reward| bound when normalize_rewards", positive())
+  hidden_sizes: tuple[int, ...] = setting(
+    (64, 64), "hidden layer widths of both MLPs, each positive, e.g. 64,64"
+  )
+  init_std: float = setting(1.0, "initial policy standard deviation", positive())
   # TPO phase (Algorithm 1, Eq. 8).
-  switch_ratio: float = 0.5  # ρ: iterations <= ρ·total are PPO
-  sigma_coef: float = 1.0  # c2
-  log_sigma_loss: bool = False  # Eq. (8) on σ (paper) or on log σ
-  sigma_target: str = "policy"  # σ_TS: policy | visits | smoothed | unbiased (docs/fidelity.md)
-  clip_targets: bool = False  # μ_TS of the actions the env plays, clipped to [-1, 1]
-  tpo_learning_rate: float = 3e-4  # Adam's step in the TPO phase (Table 2: 3e-4 and 9e-4)
-  replay_iterations: int = 0  # M: past TPO iterations kept beside the current one
-  # Tree search (Table 2; see docs/search.md): the fields named as SearchConfig's make `search`.
-  num_simulations: int = 32
-  num_actions: int = 32
-  c_puct: float = 3.0
-  dirichlet_alpha: float = 1.75
-  dirichlet_weight: float = 0.5
-  temperature: float = 5.0
-  temperature_mode: str = "threshold"
-  prior: str = "density"
-  q_transform: str = "minmax"  # Q in PUCT: minmax (the tree's [0, 1]) | none (raw, paper)
-  expand: str = "all"
-  state_storage: str = "edges"
-  parallel_simulations: int = 1
-  virtual_loss: float = 1.0
-  # Devices (tpo_jax/parallel.py): the env batch is split over this many; 0 means all of them.
-  num_devices: int = 0
+  switch_ratio: float = setting(
+    0.5, "rho: the first rho*N iterations are PPO, the rest TPO", within(0, 1), "rho"
+  )
+  sigma_coef: float = setting(1.0, "c2, weight of the sigma term of Eq. (8)", at_least(0), "c2")
+  log_sigma_loss: bool = setting(False, "Eq. (8) on log sigma instead of sigma (the paper's)")
+  tpo_learning_rate: float = setting(
+    3e-4, "Adam's step in the TPO phase (Table 2: 3e-4 and 9e-4)", positive()
+  )
+  replay_iterations: int = setting(
+    0, "M, past TPO iterations replayed beside the current one", at_least(0)
+  )
+  # Tree search (Table 2; docs/search.md), discount and sigma_TS included.
+  search: SearchConfig = SearchConfig()
+  # Devices (tpo_jax/parallel.py).
+  num_devices: int = setting(
+    0, "devices to split the env batch over (0: all local devices)", at_least(0, "0: all devices")
+  )
   # Host loop.
-  num_evals: int = 2  # deterministic evaluations, evenly spaced, the last at the end (0: none)
-  num_eval_envs: int = 16
-  checkpoint_every: int = 50  # iterations
-  max_to_keep: int = 3
-  run_dir: str = "runs"
+  num_evals: int = setting(
+    2, "deterministic evaluations, evenly spaced, the last at the end (0: none)", at_least(0)
+  )
+  num_eval_envs: int = setting(16, "episodes per evaluation", positive())
+  checkpoint_every: int = setting(
+    50, "iterations between checkpoints (the switch and the end always save)", positive()
+  )
+  max_to_keep: int = setting(
+    3, "checkpoints kept (the newest ones, plus the switch point's)", positive()
+  )
+  run_dir: str = setting("runs", "folder that holds the runs")
 
   # -- derived -----------------------------------------------------------------------------
   @property
@@ -103,17 +126,35 @@ class Config:
     return self.horizon // self.minibatch_size
 
   @property
-  def search(self) -> SearchConfig:
-    """The tree search's settings: this config's fields of the same names. Raises ConfigError."""
-    try:
-      return SearchConfig(**{name: getattr(self, name) for name in SearchConfig.field_names()})
-    except SearchConfigError as e:
-      raise ConfigError(e.reason) from None
+  def discount(self) -> float:
+    """gamma: one value for the search's backups, GAE and the reward scale (`search.discount`)."""
+    return self.search.discount
 
   def to_dict(self) -> dict[str, Any]:
-    return dataclasses.asdict(self)
+    """The flat settings, config.json's form: `search`'s fields in its place."""
+    out = {}
+    for name, value in dataclasses.asdict(self).items():
+      out.update(value if name == "search" else {name: value})
+    return out
+
+  def get(self, name: str) -> Any:
+    """The value of the flat setting `name` (a `FIELDS` key)."""
+    return getattr(self.search if name in SEARCH_FIELDS else self, name)
 
 
+def _flat_fields() -> dict[str, dataclasses.Field]:
+  out = {}
+  for field in dataclasses.fields(Config):
+    if field.name == "search":
+      out.update({f.name: f for f in dataclasses.fields(SearchConfig)})
+    else:
+      out[field.name] = field
+  return out
+
+
+# Every setting by its flat name (the command line's, config.json's), in Config's order.
+FIELDS: dict[str, dataclasses.Field] = _flat_fields()
+SEARCH_FIELDS = frozenset(SearchConfig.field_names())
 BASE = Config()
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -166,13 +207,23 @@ ENV_DIFFS: dict[str, dict[str, dict[str, Any]]] = {
 
 
 def _apply(config: Config, updates: dict[str, Any], source: str) -> Config:
-  fields = {f.name: f for f in dataclasses.fields(Config)}
-  clean = {}
+  """`config` with the flat settings `updates` (coerced); a search value is checked here."""
+  top, search = {}, {}
   for name, value in updates.items():
-    if name not in fields:
-      raise ConfigError(f"unknown config field {name!r} in {source}; valid: {', '.join(fields)}")
-    clean[name] = _coerce(name, value, type(getattr(BASE, name)))
-  return dataclasses.replace(config, **clean)
+    if name not in FIELDS:
+      raise ConfigError(f"unknown config field {name!r} in {source}; valid: {', '.join(FIELDS)}")
+    (search if name in SEARCH_FIELDS else top)[name] = coerce(name, value)
+  if search:
+    try:
+      top["search"] = dataclasses.replace(config.search, **search)
+    except SearchConfigError as e:
+      raise ConfigError(e.reason) from None
+  return dataclasses.replace(config, **top)
+
+
+def coerce(name: str, value: Any) -> Any:
+  """`value` (a string of the command line, or JSON's) as the type of the setting `name`."""
+  return _coerce(name, value, type(FIELDS[name].default))
 
 
 def _coerce(name: str, value: Any, kind: type) -> Any:
@@ -213,8 +264,11 @@ def make(env: str, preset: str = "paper", overrides: dict[str, Any] | None = Non
   return config
 
 
-def from_dict(d: dict[str, Any]) -> Config:
-  """Rebuilds a saved config (e.g. from a checkpoint's config.json)."""
+def from_dict(d: dict[str, Any], check: bool = True) -> Config:
+  """Rebuilds a saved config (e.g. from a checkpoint's config.json, flat). `check=False` reads
+  one saved before a Config change as it is: unknown keys dropped, no `validate`."""
+  if not check:
+    return _apply(BASE, {k: v for k, v in d.items() if k in FIELDS}, "saved config")
   config = _apply(BASE, d, "saved config")
   validate(config)
   return config
@@ -242,20 +296,9 @@ def validate(c: Config) -> None:
     if not ok:
       raise ConfigError(message)
 
-  for name in (
-    "total_steps",
-    "num_envs",
-    "unroll_length",
-    "episode_length",
-    "num_epochs",
-    "minibatch_size",
-    "num_seeds",
-    "num_eval_envs",
-    "checkpoint_every",
-    "max_to_keep",
-  ):
-    need(getattr(c, name) > 0, f"{name} must be positive, got {getattr(c, name)}")
-  need(0.0 <= c.switch_ratio <= 1.0, f"switch_ratio (rho) must be in [0, 1], got {c.switch_ratio}")
+  # Each field's own range (settings.py); the search's were checked when it was built, so a bad
+  # value never reaches a compile (or, in pair mode, the end of the PPO branch).
+  settings.check(c, ConfigError)
   need(
     c.horizon % c.minibatch_size == 0,
     f"minibatch_size {c.minibatch_size} must divide the horizon num_envs*unroll_length "
@@ -265,14 +308,6 @@ def validate(c: Config) -> None:
     c.num_iterations >= 1,
     f"total_steps {c.total_steps} is less than one iteration ({c.horizon} steps)",
   )
-  need(0.0 < c.discount <= 1.0, f"discount must be in (0, 1], got {c.discount}")
-  need(0.0 <= c.gae_lambda <= 1.0, f"gae_lambda must be in [0, 1], got {c.gae_lambda}")
-  need(c.learning_rate > 0, f"learning_rate must be positive, got {c.learning_rate}")
-  need(c.tpo_learning_rate > 0, f"tpo_learning_rate must be positive, got {c.tpo_learning_rate}")
-  need(c.reward_clip > 0, f"reward_clip must be positive, got {c.reward_clip}")
-  need(c.replay_iterations >= 0, f"replay_iterations must be >= 0, got {c.replay_iterations}")
-  need(c.num_evals >= 0, f"num_evals must be >= 0, got {c.num_evals}")
-  need(c.num_devices >= 0, f"num_devices must be >= 0 (0: all devices), got {c.num_devices}")
   need(
     c.num_devices == 0 or c.num_envs % c.num_devices == 0,
     f"num_envs {c.num_envs} must be divisible by num_devices {c.num_devices}",
@@ -281,17 +316,7 @@ def validate(c: Config) -> None:
     len(c.hidden_sizes) >= 1 and all(h > 0 for h in c.hidden_sizes),
     f"hidden_sizes must be positive widths, got {c.hidden_sizes}",
   )
-  # Optimisation and losses.
-  need(c.seed >= 0, f"seed must be >= 0, got {c.seed}")
-  need(c.max_grad_norm > 0, f"max_grad_norm must be positive, got {c.max_grad_norm}")
-  need(c.clip_eps > 0, f"clip_eps (PPO's epsilon) must be positive, got {c.clip_eps}")
-  need(c.value_coef >= 0, f"value_coef (c1) must be >= 0, got {c.value_coef}")
-  need(c.init_std > 0, f"init_std must be positive, got {c.init_std}")
-  need(c.sigma_coef >= 0, f"sigma_coef (c2) must be >= 0, got {c.sigma_coef}")
-  # Tree search: through SearchConfig's own rules, in every mode, so that a bad value never
-  # reaches a compile (or, in pair mode, the end of the PPO branch).
-  c.search  # noqa: B018  (raises ConfigError)
-  for name, value in dataclasses.asdict(c).items():
+  for name, value in c.to_dict().items():
     if isinstance(value, float) and not math.isfinite(value):
       raise ConfigError(f"{name} must be a finite number, got {value}")
 

@@ -4,14 +4,15 @@ Two actors, each on the same N fresh episodes (one full episode per env, no auto
 
   policy  the policy mean a = mu_theta(s), as in training's deterministic evaluation;
   search  the TPO tree search (search.py) as the actor, with the saved config's S, K, c_puct and
-          prior (--num_simulations / --num_actions override S and K). At test time the search
-          plays its most visited root child (temperature_mode greedy) and puts no Dirichlet noise
-          on the root priors (dirichlet_weight 0): both are exploration for training, as in
+          prior (--num_simulations / --num_actions override S and K), its rewards at training's
+          running reward scale (the checkpoint's reward_stats). At test time the search plays
+          its most visited root child (temperature_mode greedy) and puts no Dirichlet noise on
+          the root priors (dirichlet_weight 0): both are exploration for training, as in
           AlphaZero's evaluation. --temperature_mode / --dirichlet_weight restore them.
 
 Everything comes from the checkpoint folder alone: the saved config (env, sizes, search
 settings), the policy and value parameters, and the observation normaliser. A run of vmapped
-seeds is evaluated on its first seed, as `checkpoint.load_policy` does.
+seeds is evaluated on its first seed, as `agent.load_policy` does.
 
 Outputs: a table on stdout, and the same numbers (plus every episode's return and length) as JSON
 (--out, default <run>/eval-<step>.json, or eval-<step>-2.json and so on when that exists:
@@ -33,33 +34,34 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable
 from typing import Any
 
 import jax
 import numpy as np
 
+from tpo_jax import agent as agent_lib
 from tpo_jax import checkpoint as checkpoint_lib
 from tpo_jax import cli, envs
 from tpo_jax import config as config_lib
 from tpo_jax import render as render_lib
 from tpo_jax import rollout as rollout_lib
-from tpo_jax import search as search_lib
 
 MODES = ("policy", "search", "both")
 ACTORS = ("policy", "search")
 EXIT_BAD_INPUT = 2
 EXIT_PICTURE_FAILED = 3
 
-# Test-time search settings that differ from training's; each is a flag.
+# Test-time search settings that differ from training's; every search setting is a flag.
 TEST_TIME_SEARCH = {"temperature_mode": "greedy", "dirichlet_weight": 0.0}
 
-ActFn = Callable[[Any, Any], Any]  # (key, env_state [B]) -> action [B, A]
+ActFn = agent_lib.ActFn  # (key, env_state [B]) -> action [B, A]
 CheckpointError = checkpoint_lib.CheckpointError
 
 
-Agent = checkpoint_lib.Agent
-load_agent = checkpoint_lib.load_agent  # the one checkpoint -> agent loader (shapes checked)
+Agent = agent_lib.Agent
+load_agent = agent_lib.load_agent  # the one checkpoint -> agent loader (shapes checked)
+policy_actor = agent_lib.policy_actor  # the policy mean
+search_actor = agent_lib.search_actor  # the tree search, at training's reward scale
 
 
 def _check_env(agent: Agent, env) -> None:
@@ -75,32 +77,9 @@ def _check_env(agent: Agent, env) -> None:
 # Actors and the pure evaluation loop.
 
 
-def policy_actor(agent: Agent) -> ActFn:
-  """The policy mean on the normalised observation: `checkpoint.make_policy`, as load_policy."""
-  policy_fn = checkpoint_lib.make_policy(agent, deterministic=True)
-
-  def act(key, env_state):
-    del key
-    return policy_fn(env_state.obs)
-
-  return act
-
-
 def search_config(agent: Agent, overrides: dict):
-  """The SearchConfig of the saved config with `overrides` (Config field names) applied."""
-  config = dataclasses.replace(agent.config, **overrides)
-  config_lib.validate(config)  # SearchConfig's rules included: one ConfigError line
-  return config.search
-
-
-def search_actor(agent: Agent, env, config) -> ActFn:
-  """The tree search's played action at each step (search.py, with `config` a SearchConfig)."""
-  search_fn = search_lib.make_search_fn(env, agent.networks, config)
-
-  def act(key, env_state):
-    return search_fn(agent.params, agent.obs_stats, env_state, key).action
-
-  return act
+  """The SearchConfig of the saved config with `overrides` (its field names) applied."""
+  return config_lib.with_overrides(agent.config, overrides, "the command line").search
 
 
 def run_episodes(env, act_fn: ActFn, key, num_envs: int, record: bool = False):
@@ -201,24 +180,12 @@ def build_parser() -> argparse.ArgumentParser:
     help="canvas: self-contained (default); brax: brax's page, loads JS from CDNs",
   )
   p.add_argument("--video_size", default="640x480", help="WIDTHxHEIGHT (default 640x480)")
-  p.add_argument("--num_simulations", type=_positive, default=None, help="S (default: saved)")
-  p.add_argument("--num_actions", type=_positive, default=None, help="K (default: saved)")
-  p.add_argument(
-    "--temperature_mode",
-    default=TEST_TIME_SEARCH["temperature_mode"],
-    help="how the search picks its move (default greedy: most visited)",
-  )
-  p.add_argument(
-    "--dirichlet_weight",
-    type=float,
-    default=TEST_TIME_SEARCH["dirichlet_weight"],
-    help="root noise weight (default 0 at test time)",
-  )
   p.add_argument("--episode_length", type=_positive, default=None, help="(default: saved)")
   p.add_argument(
     "--batch_size", type=_positive, default=None, help="episodes run in parallel (default: all)"
   )
   p.add_argument("--seed", type=int, default=0, help="initial states (default 0)")
+  cli.add_search_flags(p, TEST_TIME_SEARCH, "the saved config's; at test time as shown")
   return p
 
 
@@ -279,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
   try:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     video_size = _video_size(args.video_size)
-    directory, step, _ = checkpoint_lib.read_meta(args.checkpoint)
+    directory, step, meta = checkpoint_lib.read_meta(args.checkpoint)
     actors = ACTORS if args.mode == "both" else (args.mode,)
     render_actor = args.render_actor or actors[0]
     if render_actor not in actors and (args.render or args.video):
@@ -305,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
 
   cli.enable_compilation_cache()
   try:
-    agent = load_agent(os.path.join(directory, str(step)))
+    agent = load_agent(os.path.join(directory, str(step)), meta)  # verified once, above
     cli.silence_import_noise(import_mujoco=agent.config.env in envs.MJX_ENVS)
     episode_length = args.episode_length or agent.config.episode_length
     env = envs.load(agent.config.env, episode_length)
@@ -314,14 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     if "policy" in actors:
       act_fns["policy"] = policy_actor(agent)
     if "search" in actors:
-      overrides = {
-        "temperature_mode": args.temperature_mode,
-        "dirichlet_weight": args.dirichlet_weight,
-      }
-      for name in ("num_simulations", "num_actions"):
-        if getattr(args, name) is not None:
-          overrides[name] = getattr(args, name)
-      search = search_config(agent, overrides)
+      search = search_config(agent, cli.search_overrides(args, TEST_TIME_SEARCH))
       act_fns["search"] = search_actor(agent, env, search)
   except (config_lib.ConfigError, CheckpointError) as e:
     print(f"error: {e}", file=sys.stderr)

@@ -124,8 +124,7 @@ def _config(saved: dict) -> config_lib.Config:
   try:
     return config_lib.from_dict(saved)
   except config_lib.ConfigError:
-    fields = {f.name for f in dataclasses.fields(config_lib.Config)}
-    return dataclasses.replace(config_lib.BASE, **{k: v for k, v in saved.items() if k in fields})
+    return config_lib.from_dict(saved, check=False)
 
 
 def load_results(results_dir: str) -> list[Result]:

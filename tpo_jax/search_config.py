@@ -2,12 +2,16 @@
 
 A leaf module without JAX, so the command line (`config.validate`) checks search settings through
 the same rules as `search.search` without building anything. `search.SearchConfig` is this class;
-`config.Config.search` builds it from the run's config, the one place the two meet.
+`config.Config.search` is one, and its fields are flat on the command line and in config.json
+(`num_simulations`, not `search.num_simulations`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+
+from tpo_jax import settings
+from tpo_jax.settings import at_least, one_of, positive, setting, within
 
 PRIORS = ("density", "uniform")  # search.PRIOR_FNS implements each
 EXPANDS = ("all", "lazy")
@@ -15,6 +19,12 @@ STORAGES = ("edges", "nodes")
 TEMPERATURE_MODES = ("threshold", "softmax", "greedy")
 Q_TRANSFORMS = ("none", "minmax")  # tree.Q_TRANSFORM_FNS implements each
 SIGMA_TARGETS = ("visits", "smoothed", "unbiased", "policy")  # tree.root_statistics
+
+
+# The paper's literal reading (raw Q in PUCT, sigma_TS from the visits), for
+# `dataclasses.replace(SearchConfig(), **PAPER_LITERAL)`; docs/fidelity.md says why training
+# departs from it.
+PAPER_LITERAL = {"q_transform": "none", "sigma_target": "visits"}
 
 
 class SearchConfigError(ValueError):
@@ -27,59 +37,63 @@ class SearchConfigError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class SearchConfig:
-  """Search settings; defaults are the paper's Table 2. Hashable, so usable as a static arg."""
+  """Search settings; defaults are the ones that train (Table 2, with the project's Q transform
+  and sigma_TS: `PAPER_LITERAL` restores the paper's reading). Hashable, so usable as a static
+  arg. Each field's meaning and range are declared beside it (settings.py): the command line's
+  flags and help are made from them."""
 
-  num_simulations: int = 32  # S per decision
-  num_actions: int = 32  # K children sampled per node
-  c_puct: float = 3.0  # exploration constant of Eq. (1)
-  dirichlet_alpha: float = 1.75  # root noise eta ~ Dir(alpha)
-  dirichlet_weight: float = 0.5  # omega: root prior = (1 - omega) * p + omega * eta
-  discount: float = 0.99  # gamma of Eq. (2)
-  prior: str = "density"  # "density": softmax of log pi(a_k|s) over K; "uniform": 1/K
-  expand: str = "all"  # "all": step the K children at expansion; "lazy": step an edge on entry
-  state_storage: str = "edges"  # "edges": keep children states; "nodes": keep node states only
-  parallel_simulations: int = 1  # P leaves per round (virtual loss); 1 is paper-exact
-  virtual_loss: float = 1.0  # pending visits per in-flight simulation (P > 1 only)
-  temperature: float = 5.0  # tau: a move count for "threshold", a temperature for "softmax"
-  temperature_mode: str = "threshold"  # how the played action is chosen from the visits
-  q_transform: str = "none"  # "none": raw Q in PUCT (paper); "minmax": the tree's [0, 1] (MuZero)
-  sigma_target: str = "visits"  # definition of sigma_TS (tree.root_statistics)
-  clip_targets: bool = False  # mu_TS of the played (clipped to [-1, 1]) actions
+  num_simulations: int = setting(32, "simulations per decision", at_least(1), "S")
+  num_actions: int = setting(32, "children sampled per node", at_least(1), "K")
+  c_puct: float = setting(3.0, "exploration constant of PUCT (Eq. 1)", at_least(0))
+  dirichlet_alpha: float = setting(1.75, "root noise eta ~ Dir(alpha)", positive())
+  dirichlet_weight: float = setting(
+    0.5, "omega, weight of the root noise: prior = (1 - omega) p + omega eta", within(0, 1)
+  )
+  discount: float = setting(
+    0.99, "gamma of the search's backups (Eq. 2), GAE and the reward scale", within(0, 1, True)
+  )
+  prior: str = setting(
+    "density", "priors: density (softmax of log pi over the K) or uniform (1/K)", one_of(PRIORS)
+  )
+  expand: str = setting(
+    "all", "all: step the K children at expansion; lazy: step an edge on entry", one_of(EXPANDS)
+  )
+  state_storage: str = setting(
+    "edges", "edges: keep children states; nodes: keep node states only", one_of(STORAGES)
+  )
+  parallel_simulations: int = setting(
+    1, "leaves per round (virtual loss); must divide S; 1 is paper-exact", at_least(1), "P"
+  )
+  virtual_loss: float = setting(
+    1.0, "pending visits per in-flight simulation (P > 1 only)", at_least(0)
+  )
+  temperature: float = setting(
+    5.0, "tau: a visit-count threshold (threshold mode) or a softmax temperature (> 0)", at_least(0)
+  )
+  temperature_mode: str = setting(
+    "threshold", "how the played action is chosen from the visits", one_of(TEMPERATURE_MODES)
+  )
+  q_transform: str = setting(
+    "minmax",
+    "Q in PUCT: minmax (the tree's [0, 1], MuZero) or none (raw, the paper)",
+    one_of(Q_TRANSFORMS),
+  )
+  sigma_target: str = setting(
+    "policy",
+    "definition of sigma_TS (tree.root_statistics, docs/fidelity.md)",
+    one_of(SIGMA_TARGETS),
+  )
+  clip_targets: bool = setting(False, "mu_TS of the played actions, clipped to [-1, 1]")
 
   def __post_init__(self):
-    def check(ok, message):
-      if not ok:
-        raise SearchConfigError(message)
-
+    settings.check(self, SearchConfigError)  # each field's own range
     s, p = self.num_simulations, self.parallel_simulations
-    check(s >= 1, f"num_simulations (S) must be >= 1, got {s}")
-    check(self.num_actions >= 1, f"num_actions (K) must be >= 1, got {self.num_actions}")
-    check(p >= 1 and s % p == 0, f"parallel_simulations {p} must divide num_simulations {s}")
-    check(self.c_puct >= 0, f"c_puct must be >= 0, got {self.c_puct}")
-    check(self.dirichlet_alpha > 0, f"dirichlet_alpha must be positive, got {self.dirichlet_alpha}")
-    check(
-      0 <= self.dirichlet_weight <= 1,
-      f"dirichlet_weight must be in [0, 1], got {self.dirichlet_weight}",
-    )
-    check(0 <= self.discount <= 1, f"discount must be in [0, 1], got {self.discount}")
-    check(self.virtual_loss >= 0, f"virtual_loss must be >= 0, got {self.virtual_loss}")
-    for name, valid in (
-      ("temperature_mode", TEMPERATURE_MODES),
-      ("state_storage", STORAGES),
-      ("prior", PRIORS),
-      ("expand", EXPANDS),
-      ("q_transform", Q_TRANSFORMS),
-      ("sigma_target", SIGMA_TARGETS),
-    ):
-      value = getattr(self, name)
-      check(value in valid, f"{name} must be one of {', '.join(valid)}, got {value!r}")
-    if self.temperature_mode == "softmax":
-      check(
-        self.temperature > 0,
-        f"temperature must be > 0 with temperature_mode softmax, got {self.temperature}",
+    if s % p:
+      raise SearchConfigError(f"parallel_simulations {p} must divide num_simulations {s}")
+    if self.temperature_mode == "softmax" and self.temperature <= 0:
+      raise SearchConfigError(
+        f"temperature must be > 0 with temperature_mode softmax, got {self.temperature}"
       )
-    else:
-      check(self.temperature >= 0, f"temperature must be >= 0, got {self.temperature}")
 
   @classmethod
   def field_names(cls) -> tuple[str, ...]:

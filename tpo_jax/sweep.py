@@ -267,7 +267,7 @@ def _check_grid(spec: Spec) -> None:
       envs_lib.check_name(env)
     except ValueError as e:
       _fail(str(e))
-  fields = [f.name for f in dataclasses.fields(config_lib.Config)]
+  fields = list(config_lib.FIELDS)
   for kind, names in (("axis", spec.axes), ("override", spec.overrides)):
     for field in names:
       if field in _RESERVED:
@@ -314,7 +314,7 @@ def plan(spec: Spec, out: str) -> list[Run]:
         except config_lib.ConfigError as e:
           where = point_label(tuple(zip(spec.axes, values, strict=True)))
           raise config_lib.ConfigError(f"{env} {where} seed {seeds[0]}: {e}") from None
-        point = tuple((k, getattr(config, k)) for k in spec.axes)
+        point = tuple((k, config.get(k)) for k in spec.axes)
         seed_dir = f"seed{seeds[0]}" if len(seeds) == 1 else "seeds" + "_".join(map(str, seeds))
         run_dir = os.path.abspath(os.path.join(out, env, point_label(point), seed_dir))
         runs.append(Run(env, seeds, point, spec.mode, config, run_dir))

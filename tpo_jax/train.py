@@ -13,7 +13,6 @@ progress bar, metrics, evaluation and checkpoints. The pure part is `train_step.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import os
@@ -138,10 +137,10 @@ def _explicit(args: argparse.Namespace) -> dict:
         f"--config {args.config} sets {flag} {in_file!r} and the "
         f"command line --{flag} {given!r}; give it once"
       )
-  for field in dataclasses.fields(config_lib.Config):
-    value = getattr(args, field.name, None)
+  for name in config_lib.FIELDS:
+    value = getattr(args, name, None)
     if value is not None:
-      overrides[field.name] = value
+      overrides[name] = value
   return overrides
 
 
@@ -236,7 +235,7 @@ def resume_config(
   root = overrides.get("run_dir") or config_lib.BASE.run_dir
   run_dir = os.path.abspath(os.path.join(root, args.name))
   record = read_record(run_dir)
-  fields = {f.name for f in dataclasses.fields(config_lib.Config)}
+  fields = set(config_lib.FIELDS)
   unknown = [k for k in record if k not in fields and k not in RECORD_KEYS]
   if unknown:
     raise TrainError(f"--resume: {run_dir}/config.json has unknown setting {unknown[0]!r}")
@@ -256,9 +255,9 @@ def resume_config(
   except config_lib.ConfigError as e:
     raise config_lib.ConfigError(f"--resume: {e}") from None
   changes = {
-    f: (getattr(saved, f), getattr(config, f))
+    f: (saved.get(f), config.get(f))
     for f in sorted(fields)
-    if f != "run_dir" and getattr(saved, f) != getattr(config, f)
+    if f != "run_dir" and saved.get(f) != config.get(f)
   }
   conflicts += [
     f"{f} ({old!r} there, {new!r} here)" for f, (old, new) in changes.items() if f not in RESUMABLE
@@ -385,15 +384,7 @@ class _NoMetrics:
 # Training.
 
 
-def _expected_meta(config, env) -> dict:
-  return {
-    "env": config.env,
-    "observation_size": env.observation_size,
-    "action_size": env.action_size,
-    "hidden_sizes": list(config.hidden_sizes),
-    "num_envs": config.num_envs,
-    "num_seeds": config.num_seeds,
-  }
+_expected_meta = checkpoint_lib.expected_meta
 
 
 def _host_row(metrics: dict, seeds: int) -> dict:
@@ -500,6 +491,7 @@ def train(
   """
   # The jitted program's modules (flax, optax): imported here, not at the top, so that --help
   # and a bad flag need not load them.
+  from tpo_jax import agent as agent_lib
   from tpo_jax import rollout as rollout_lib
   from tpo_jax import train_step as train_step_lib
 
@@ -555,7 +547,7 @@ def train(
       networks = train_step_lib.make_networks(config, env)
 
       def one(params, obs_stats, key):
-        act = lambda k, obs, s: (networks.policy(params, obs)[0], {})
+        act = agent_lib.mean_actor(networks, params)
         return rollout_lib.evaluate(env, act, obs_stats, key, config.num_eval_envs)
 
       policy_mean_fn = jax.jit(jax.vmap(one) if seeds > 1 else one)
