@@ -88,7 +88,7 @@ class Config:
   search: SearchConfig = SearchConfig()
   # Devices (tpo_jax/parallel.py).
   num_devices: int = setting(
-    0, "devices to split the env batch over (0: all local devices)", at_least(0, "0: all devices")
+    0, "devices to split the env batch over", at_least(0, "0: all local devices")
   )
   # Host loop.
   num_evals: int = setting(
