@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import ctypes
-import dataclasses
 import json
 import math
 import os
@@ -22,6 +21,7 @@ import signal
 import sys
 import threading
 import time
+import types
 from collections.abc import Callable
 
 import jax
@@ -143,10 +143,10 @@ def _explicit(args: argparse.Namespace) -> dict:
         f"--config {args.config} sets {flag} {in_file!r} and the "
         f"command line --{flag} {given!r}; give it once"
       )
-  for field in dataclasses.fields(config_lib.Config):
-    value = getattr(args, field.name, None)
+  for name in config_lib.FIELDS:
+    value = getattr(args, name, None)
     if value is not None:
-      overrides[field.name] = value
+      overrides[name] = value
   return overrides
 
 
@@ -192,7 +192,7 @@ def resume_config(
   root = overrides.get("run_dir") or config_lib.BASE.run_dir
   run_dir = os.path.abspath(os.path.join(root, args.name))
   record = run_dir_lib.read_record(run_dir)
-  fields = {f.name for f in dataclasses.fields(config_lib.Config)}
+  fields = set(config_lib.FIELDS)
   unknown = [k for k in record if k not in fields and k not in RECORD_KEYS]
   if unknown:
     raise TrainError(f"--resume: {run_dir}/config.json has unknown setting {unknown[0]!r}")
@@ -212,9 +212,9 @@ def resume_config(
   except config_lib.ConfigError as e:
     raise config_lib.ConfigError(f"--resume: {e}") from None
   changes = {
-    f: (getattr(saved, f), getattr(config, f))
+    f: (saved.get(f), config.get(f))
     for f in sorted(fields)
-    if f != "run_dir" and getattr(saved, f) != getattr(config, f)
+    if f != "run_dir" and saved.get(f) != config.get(f)
   }
   conflicts += [
     f"{f} ({old!r} there, {new!r} here)" for f, (old, new) in changes.items() if f not in RESUMABLE
@@ -263,22 +263,7 @@ class _NoMetrics:
 # Training.
 
 
-def _sizes_meta(config) -> dict:
-  """What a checkpoint must match that the config alone names (`checkpoint.check_compatible`)."""
-  return {
-    "env": config.env,
-    "hidden_sizes": list(config.hidden_sizes),
-    "num_envs": config.num_envs,
-    "num_seeds": config.num_seeds,
-  }
-
-
-def _expected_meta(config, env) -> dict:
-  return {
-    **_sizes_meta(config),
-    "observation_size": env.observation_size,
-    "action_size": env.action_size,
-  }
+_expected_meta = checkpoint_lib.expected_meta
 
 
 def _host_row(metrics: dict, seeds: int) -> dict:
@@ -519,6 +504,7 @@ def tpo_eta_note(seconds: float, left: int, config: config_lib.Config) -> str:
 
 def _make_evaluator(config: config_lib.Config, env):
   """evaluate(state) -> metrics of the deterministic policy; compiled on first use."""
+  from tpo_jax import agent as agent_lib
   from tpo_jax import rollout as rollout_lib
   from tpo_jax import train_step as train_step_lib
 
@@ -526,7 +512,7 @@ def _make_evaluator(config: config_lib.Config, env):
   networks = train_step_lib.make_networks(config, env)
 
   def one(params, obs_stats, key):
-    act = lambda k, obs, s: (networks.policy(params, obs)[0], {})
+    act = agent_lib.mean_actor(networks, params)
     return rollout_lib.evaluate(env, act, obs_stats, key, config.num_eval_envs)
 
   fn = jax.jit(jax.vmap(one) if seeds > 1 else one)
@@ -759,8 +745,8 @@ def check_restore(path: str, config: config_lib.Config) -> str:
   sizes, and before the run's end. Returns its absolute path."""
   _, step, meta = checkpoint_lib.read_meta(path)
   # The observation and action sizes follow from the env; train() checks them on the loaded env.
-  sizes = {k: meta.get(k) for k in ("observation_size", "action_size")}
-  checkpoint_lib.check_compatible(meta, {**_sizes_meta(config), **sizes}, path)
+  sizes = types.SimpleNamespace(**{k: meta.get(k) for k in ("observation_size", "action_size")})
+  checkpoint_lib.check_compatible(meta, checkpoint_lib.expected_meta(config, sizes), path)
   iteration = int(meta.get("iteration", step))
   if iteration >= config.num_iterations:
     raise config_lib.ConfigError(
