@@ -38,7 +38,7 @@ KEYS = (
 
 def _program(env_name, seeds, overrides, phases):
   c = config_lib.make(env_name, overrides={"num_seeds": seeds, **overrides})
-  env = envs.load(env_name, c.episode_length)
+  env = envs.for_config(c)
   init_fn, step_fn = train_step.make_train_step(c, env, phases)
   nets = train_step.make_networks(c, env)
 

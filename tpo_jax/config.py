@@ -48,6 +48,14 @@ class Config:
   )
   unroll_length: int = setting(16, "steps each env plays per iteration", positive())
   episode_length: int = setting(1000, "time limit of an episode, in env steps", positive())
+  # MuJoCo's opt.iterations / opt.ls_iterations for the MJX tasks (docs/fidelity.md, "MJX
+  # solver"); the pure-JAX tasks have no solver and ignore them.
+  solver_iterations: int = setting(
+    0, "MJX constraint-solver iterations (0: the task's XML value)", at_least(0)
+  )
+  solver_ls_iterations: int = setting(
+    0, "MJX line-search iterations per solver iteration (0: the task's XML value)", at_least(0)
+  )
   # Optimisation (Table 2).
   num_epochs: int = setting(10, "SGD passes over each iteration's T transitions", positive())
   minibatch_size: int = setting(

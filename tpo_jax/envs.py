@@ -177,8 +177,16 @@ class BraxEnv(Env):
   unchanged; brax's `done` is termination only (we add the time limit ourselves).
   """
 
-  def __init__(self, name: str, brax_env: Any, episode_length: int = 1000):
+  def __init__(
+    self,
+    name: str,
+    brax_env: Any,
+    episode_length: int = 1000,
+    solver: tuple[int, int] | None = None,
+  ):
     self.name = name
+    if solver is not None:
+      set_solver(brax_env, *solver)
     self._env = brax_env
     # brax's `observation_size` runs a whole reset op by op (over a minute on CPU for most
     # tasks); its shape alone is the same, from tracing.
@@ -204,6 +212,28 @@ class BraxEnv(Env):
   def _step(self, core, ctrl):
     s = self._env.step(core, ctrl)
     return s, s.obs, s.reward, s.done
+
+
+def set_solver(brax_env: Any, iterations: int, ls_iterations: int) -> None:
+  """Sets the MJX constraint solver's iteration caps of `brax_env` in place, before any jit.
+
+  MJX's `Option.iterations` / `ls_iterations` are static (Python ints in the model's treedef),
+  so they change the compiled program: 1 iteration skips the solver's while loop altogether. 0
+  keeps the env's own value (brax's XMLs: 4 / 50 for hopper and walker2d).
+  """
+  opt = brax_env.sys.opt
+  opt = opt.replace(
+    iterations=int(iterations) or opt.iterations,
+    ls_iterations=int(ls_iterations) or opt.ls_iterations,
+  )
+  brax_env.sys = brax_env.sys.replace(opt=opt)
+
+
+def solver_of(env: Env) -> tuple[int, int] | None:
+  """(iterations, ls_iterations) of an MJX env's solver; None for the pure-JAX tasks."""
+  if not isinstance(env, BraxEnv):
+    return None
+  return int(env.sys.opt.iterations), int(env.sys.opt.ls_iterations)
 
 
 def _make_mjx_swimmer():
@@ -296,16 +326,30 @@ def check_name(name: str) -> None:
 
 
 @functools.cache
-def _load_cached(name: str, episode_length: int | None) -> Env:
+def _load_cached(name: str, episode_length: int | None, solver: tuple[int, int] | None) -> Env:
   if name in _TINY_TASKS:
     kwargs = {} if episode_length is None else {"episode_length": episode_length}
     return _TINY_TASKS[name](**kwargs)
   if name in _GYMNAX_TASKS:
     return GymnaxEnv(name, _GYMNAX_TASKS[name], episode_length)
-  return BraxEnv(name, _MJX_TASKS[name](), episode_length or 1000)
+  return BraxEnv(name, _MJX_TASKS[name](), episode_length or 1000, solver)
 
 
-def load(name: str, episode_length: int | None = None) -> Env:
-  """Builds (once per process) the env registered as `name`."""
+def load(
+  name: str, episode_length: int | None = None, solver: tuple[int, int] | None = None
+) -> Env:
+  """Builds (once per process and settings) the env registered as `name`.
+
+  `solver`: (iterations, ls_iterations) of the MJX constraint solver, 0 keeping the env's own;
+  ignored by the pure-JAX tasks, which have none.
+  """
   check_name(name)
-  return _load_cached(name, episode_length)
+  if solver is not None and not any(solver):
+    solver = None
+  return _load_cached(name, episode_length, None if solver is None else tuple(solver))
+
+
+def for_config(config: Any) -> Env:
+  """The env a `Config` trains on: its task, time limit and MJX solver settings."""
+  solver = (config.solver_iterations, config.solver_ls_iterations)
+  return load(config.env, config.episode_length, solver)

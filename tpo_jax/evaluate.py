@@ -276,7 +276,8 @@ def main(argv: list[str] | None = None) -> int:
     agent = load_agent(os.path.join(directory, str(step)), meta)  # verified once, above
     cli.silence_import_noise(import_mujoco=agent.config.env in envs.MJX_ENVS)
     episode_length = args.episode_length or agent.config.episode_length
-    env = envs.load(agent.config.env, episode_length)
+    c = agent.config
+    env = envs.load(c.env, episode_length, (c.solver_iterations, c.solver_ls_iterations))
     _check_env(agent, env)
     act_fns, search = {}, None
     if "policy" in actors:

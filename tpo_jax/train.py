@@ -571,7 +571,7 @@ def train(
   floats). Writes metrics.*, tb/, checkpoints/ and final_metrics.json; the run's config.json is
   its caller's (`run_dir.write_record`). `abort_note` is what a second Ctrl-C prints.
   """
-  env = envs.load(config.env, config.episode_length)
+  env = envs.for_config(config)
   mesh = parallel.make_mesh(parallel.resolve_num_devices(config))  # checks B % D before compiling
   expected = _expected_meta(config, env)
   ckpt_dir = os.path.join(run_dir, "checkpoints")
