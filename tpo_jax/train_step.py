@@ -237,19 +237,43 @@ def _merge_replay_and_time(data):
   return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), data)
 
 
-def ppo_iteration(config, env, networks, optimizer, state: TrainState):
-  """Phase 1: the policy samples a rollout; Eq. (7) on it. Returns (state, metrics)."""
-  key, key_rollout, key_sgd = jax.random.split(state.key, 3)
-  params = state.params
+def sampling_actor(networks, params) -> rollout_lib.ActFn:
+  """Phase 1's actor: a ~ N(mu_theta(s), sigma_theta(s)), with its log-probability."""
 
   def act(key_act, obs, env_state):
     mean, std = networks.policy(params, obs)
     action = networks_lib.sample_action(key_act, mean, std)
     return action, {"log_prob": networks_lib.gaussian_log_prob(mean, std, action)}
 
+  return act
+
+
+def search_actor(config, search_fn, state: TrainState) -> rollout_lib.ActFn:
+  """Phase 2's actor: the tree search from each env's state, at the running reward scale; the
+  extras carry Eq. (8)'s targets mu_TS and sigma_TS."""
+  params, obs_stats = state.params, state.obs_stats
+  scale = normalizer.reward_scale(state.reward_stats) if config.normalize_rewards else 1.0
+
+  def act(key_act, obs, env_state):
+    out = search_fn(params, obs_stats, env_state, key_act, scale)
+    chosen = jnp.take_along_axis(out.visits, out.action_index[:, None], axis=1)[:, 0]
+    return out.action, {
+      "mu": out.mean,
+      "sigma": out.std,
+      "root_value": out.root_value,
+      "chosen_visits": chosen.astype(jnp.float32),
+    }
+
+  return act
+
+
+def ppo_iteration(config, env, networks, optimizer, state: TrainState):
+  """Phase 1: the policy samples a rollout; Eq. (7) on it. Returns (state, metrics)."""
+  key, key_rollout, key_sgd = jax.random.split(state.key, 3)
+  params = state.params
   env_state, episodes, tr, metrics = rollout_lib.rollout(
     env,
-    act,
+    sampling_actor(networks, params),
     functools.partial(networks.value, params),
     state.obs_stats,
     state.env_state,
@@ -322,21 +346,9 @@ def tpo_iteration(config, env, networks, optimizer, search_fn, state: TrainState
   """Phase 2: the tree search plays a rollout; Eq. (9) on the replay. Returns (state, metrics)."""
   key, key_rollout, key_sgd = jax.random.split(state.key, 3)
   params, obs_stats = state.params, state.obs_stats
-  scale = normalizer.reward_scale(state.reward_stats) if config.normalize_rewards else 1.0
-
-  def act(key_act, obs, env_state):
-    out = search_fn(params, obs_stats, env_state, key_act, scale)
-    chosen = jnp.take_along_axis(out.visits, out.action_index[:, None], axis=1)[:, 0]
-    return out.action, {
-      "mu": out.mean,
-      "sigma": out.std,
-      "root_value": out.root_value,
-      "chosen_visits": chosen.astype(jnp.float32),
-    }
-
   env_state, episodes, tr, metrics = rollout_lib.rollout(
     env,
-    act,
+    search_actor(config, search_fn, state),
     functools.partial(networks.value, params),
     obs_stats,
     state.env_state,
