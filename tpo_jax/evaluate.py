@@ -234,72 +234,117 @@ def _write_json(path: str, report: dict) -> None:
   run_dir_lib.write_json(path, report)
 
 
-def main(argv: list[str] | None = None) -> int:
-  failed_pictures: list[str] = []
+# The steps of `main`, in order. Each picture that cannot be made is one "what: why" line in
+# `failed` (stderr now, the JSON's pictures.errors later) and turns the exit code to 3.
 
-  def picture_failed(what: str, error: Exception) -> None:
-    message = f"{what}: {error}"
-    failed_pictures.append(message)
-    print(f"error: {message}", file=sys.stderr)
 
-  cli.silence_import_noise()
-  # ---- checks that need no compile: a bad checkpoint or flag stops here with exit code 2 ----
+@dataclasses.dataclass
+class _Request:
+  """What the command line asks for, checked before anything compiles."""
+
+  args: argparse.Namespace  # its --render / --video become None when that picture cannot be made
+  video_size: tuple[int, int]  # (width, height)
+  directory: str  # the checkpoints/ folder
+  step: int
+  meta: dict  # the step's saved metadata (config, sizes)
+  actors: tuple[str, ...]  # in ACTORS order
+  render_actor: str
+
+  @property
+  def wants_pictures(self) -> bool:
+    """Whether a picture (--render or --video) is still asked for."""
+    return bool(self.args.render or self.args.video)
+
+
+def _picture_failed(failed: list[str], what: str, error: Exception) -> None:
+  """Records a picture that could not be made in `failed`, and says so in one line on stderr."""
+  message = f"{what}: {error}"
+  failed.append(message)
+  print(f"error: {message}", file=sys.stderr)
+
+
+def _check_picture_flags(
+  args: argparse.Namespace, actors: tuple[str, ...], render_actor: str
+) -> None:
+  """--render_actor among the evaluated actors, --render a *.html, --video a known format."""
+  if render_actor not in actors and (args.render or args.video):
+    raise config_lib.ConfigError(
+      f"--render_actor {render_actor} is not evaluated with --mode {args.mode}"
+    )
+  if args.render and not args.render.lower().endswith((".html", ".htm")):
+    raise config_lib.ConfigError(
+      f"--render {args.render}: the viewer is a web page; name it *.html"
+    )
+  if args.video:
+    render_lib.check_video_path(args.video)
+
+
+def _read_request(argv: list[str] | None) -> _Request:
+  """Parses and checks the flags and reads the checkpoint's meta, with no compile; raises
+  ConfigError, CheckpointError or RenderError (exit code 2) on a bad flag or checkpoint."""
+  args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+  video_size = _video_size(args.video_size)
+  directory, step, meta = checkpoint_lib.read_meta(args.checkpoint)
+  actors = ACTORS if args.mode == "both" else (args.mode,)
+  render_actor = args.render_actor or actors[0]
+  _check_picture_flags(args, actors, render_actor)
+  return _Request(args, video_size, directory, step, meta, actors, render_actor)
+
+
+def _select_gl_backend(args: argparse.Namespace, failed: list[str]) -> None:
+  """Picks MuJoCo's offscreen GL backend for --video before brax (MuJoCo reads MUJOCO_GL at
+  import); with none, the video is recorded as failed and turned off."""
   try:
-    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
-    video_size = _video_size(args.video_size)
-    directory, step, meta = checkpoint_lib.read_meta(args.checkpoint)
-    actors = ACTORS if args.mode == "both" else (args.mode,)
-    render_actor = args.render_actor or actors[0]
-    if render_actor not in actors and (args.render or args.video):
-      raise config_lib.ConfigError(
-        f"--render_actor {render_actor} is not evaluated with --mode {args.mode}"
-      )
-    if args.render and not args.render.lower().endswith((".html", ".htm")):
-      raise config_lib.ConfigError(
-        f"--render {args.render}: the viewer is a web page; name it *.html"
-      )
-    if args.video:
-      render_lib.check_video_path(args.video)
-  except (config_lib.ConfigError, CheckpointError, render_lib.RenderError) as e:
-    print(f"error: {e}", file=sys.stderr)
-    return EXIT_BAD_INPUT
-  if args.video:  # MuJoCo reads MUJOCO_GL at import, so the GL backend is picked before brax
-    try:
-      backend = render_lib.select_gl_backend()
-      print(f"video: rendering with MUJOCO_GL={backend}")
-    except render_lib.RenderError as e:
-      picture_failed(f"--video {args.video}", e)
-      args.video = None
+    backend = render_lib.select_gl_backend()
+    print(f"video: rendering with MUJOCO_GL={backend}")
+  except render_lib.RenderError as e:
+    _picture_failed(failed, f"--video {args.video}", e)
+    args.video = None
 
-  cli.enable_compilation_cache()
-  try:
-    agent = load_agent(os.path.join(directory, str(step)), meta)  # verified once, above
-    cli.silence_import_noise(import_mujoco=agent.config.env in envs.MJX_ENVS)
-    episode_length = args.episode_length or agent.config.episode_length
-    c = agent.config
-    env = envs.load(c.env, episode_length, (c.solver_iterations, c.solver_ls_iterations))
-    _check_env(agent, env)
-    act_fns, search = {}, None
-    if "policy" in actors:
-      act_fns["policy"] = policy_actor(agent)
-    if "search" in actors:
-      search = search_config(agent, cli.search_overrides(args, TEST_TIME_SEARCH))
-      act_fns["search"] = search_actor(agent, env, search)
-  except (config_lib.ConfigError, CheckpointError) as e:
-    print(f"error: {e}", file=sys.stderr)
-    return EXIT_BAD_INPUT
-  if (args.render or args.video) and not render_lib.can_render(env):
-    for flag, path in (("--render", args.render), ("--video", args.video)):
-      if path:
-        picture_failed(
-          f"{flag} {path}",
-          render_lib.RenderError(
-            f"env {env.name} has no MuJoCo model to draw (only the MJX tasks render)"
-          ),
-        )
-    args.render = args.video = None
 
-  batch_size = min(args.batch_size or args.episodes, args.episodes)
+def _load_agent_and_env(request: _Request) -> tuple[Agent, Any, int]:
+  """The saved agent, its env at the episode length asked for (or the saved one) checked against
+  the agent's sizes, and that length; raises ConfigError or CheckpointError (exit code 2)."""
+  agent = load_agent(os.path.join(request.directory, str(request.step)), request.meta)
+  cli.silence_import_noise(import_mujoco=agent.config.env in envs.MJX_ENVS)
+  episode_length = request.args.episode_length or agent.config.episode_length
+  c = agent.config
+  env = envs.load(c.env, episode_length, (c.solver_iterations, c.solver_ls_iterations))
+  _check_env(agent, env)
+  return agent, env, episode_length
+
+
+def _build_actors(agent: Agent, env, request: _Request) -> tuple[dict[str, ActFn], Any]:
+  """The act functions of the requested actors by name, and the search's SearchConfig (at test
+  time, with the flags' overrides) or None without the search; raises ConfigError on a bad flag."""
+  act_fns, search = {}, None
+  if "policy" in request.actors:
+    act_fns["policy"] = policy_actor(agent)
+  if "search" in request.actors:
+    search = search_config(agent, cli.search_overrides(request.args, TEST_TIME_SEARCH))
+    act_fns["search"] = search_actor(agent, env, search)
+  return act_fns, search
+
+
+def _drop_pictures(args: argparse.Namespace, env, failed: list[str]) -> None:
+  """For an env with no MuJoCo model: each requested picture recorded as failed, then turned off."""
+  for flag, path in (("--render", args.render), ("--video", args.video)):
+    if path:
+      _picture_failed(
+        failed,
+        f"{flag} {path}",
+        render_lib.RenderError(
+          f"env {env.name} has no MuJoCo model to draw (only the MJX tasks render)"
+        ),
+      )
+  args.render = args.video = None
+
+
+def _report_header(
+  request: _Request, agent: Agent, env, episode_length: int, batch_size: int, search
+) -> dict:
+  """The JSON's settings: checkpoint, env, episodes, seed, device, and the search's config."""
+  args = request.args
   report = {
     "checkpoint": agent.checkpoint,
     "step": agent.step,
@@ -312,15 +357,17 @@ def main(argv: list[str] | None = None) -> int:
   }
   if search is not None:
     report["search_config"] = dataclasses.asdict(search)
-  print(
-    f"evaluating {env.name} from {agent.checkpoint}: {args.episodes} episodes of up to "
-    f"{episode_length} steps per actor ({', '.join(actors)})",
-    flush=True,
-  )
+  return report
+
+
+def _run_actors(env, act_fns: dict[str, ActFn], request: _Request, batch_size: int, report: dict):
+  """Each requested actor on the same episodes (one key), its numbers added to `report` under its
+  name (after `report["pictured"]` for the pictured actor); returns its episode's frames or None."""
+  args = request.args
   key = jax.random.PRNGKey(args.seed)
   frames = None
-  for actor in actors:
-    record = actor == render_actor and bool(args.render or args.video)
+  for actor in request.actors:
+    record = actor == request.render_actor and request.wants_pictures
     result = evaluate_actor(env, act_fns[actor], key, args.episodes, batch_size, record)
     if record:
       frames = result["frames"]
@@ -332,47 +379,108 @@ def main(argv: list[str] | None = None) -> int:
       }
     del result["frames"]
     report[actor] = result
-  out = args.out or default_out(os.path.dirname(directory), step)
-  print(_table(report, f"{env.name}, step {step}, {args.episodes} episodes, seed {args.seed}"))
+  return frames
+
+
+def _write_results(out: str, report: dict) -> bool:
+  """Writes the results JSON; on a full or read-only disk, one line on stderr, no file, False."""
   try:
     _write_json(out, report)
-  except OSError as e:  # a full or read-only disk: one line, and no file
+  except OSError as e:
     print(f"error: cannot write {out}: {e.strerror or e}", file=sys.stderr)
+    return False
+  return True
+
+
+def _save_viewer(
+  pictures: dict, args: argparse.Namespace, env, frames, dt: float, title: str
+) -> None:
+  """Writes the --render HTML viewer, its path in pictures["html"], and says where."""
+  pictures["html"] = render_lib.save_html(args.render, env.sys, frames, dt, title, args.viewer)
+  print(f"viewer: {pictures['html']} ({args.viewer}, {frames.num_frames} frames)")
+
+
+def _save_video(pictures: dict, request: _Request, env, frames, dt: float) -> None:
+  """Writes the --video, what render.write_video says of it in pictures["video"], and says where."""
+  pictures["video"] = render_lib.write_video(
+    request.args.video, env.sys.mj_model, frames, dt, *request.video_size
+  )
+  print(
+    f"video: {pictures['video']['path']} ({pictures['video']['frames']} frames at "
+    f"{pictures['video']['fps']:.1f} fps)"
+  )
+
+
+def _make_pictures(request: _Request, env, frames, pictured: dict, failed: list[str]) -> dict:
+  """The requested pictures of the pictured episode, after the results are written: a picture
+  that fails is recorded in `failed` and loses nothing else. Returns what was made."""
+  args = request.args
+  title = (
+    f"{env.name} · {pictured['actor']} · checkpoint {request.step} · return "
+    f"{pictured['return']:.1f} over {pictured['length']} steps"
+  )
+  dt = float(env.dt)
+  pictures = {}
+  if args.render:
+    try:
+      _save_viewer(pictures, args, env, frames, dt, title)
+    except Exception as e:  # a picture must not lose the results above
+      _picture_failed(failed, f"--render {args.render}", e)
+  if args.video:
+    try:
+      _save_video(pictures, request, env, frames, dt)
+    except Exception as e:
+      _picture_failed(failed, f"--video {args.video}", e)
+  return pictures
+
+
+def main(argv: list[str] | None = None) -> int:
+  """The command line (the module's docstring); returns the exit code."""
+  failed: list[str] = []  # pictures that could not be made, "what: why"
+  cli.silence_import_noise()
+  # ---- checks that need no compile: a bad checkpoint or flag stops here with exit code 2 ----
+  try:
+    request = _read_request(argv)
+  except (config_lib.ConfigError, CheckpointError, render_lib.RenderError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+  args = request.args
+  if args.video:
+    _select_gl_backend(args, failed)
+
+  cli.enable_compilation_cache()
+  try:
+    agent, env, episode_length = _load_agent_and_env(request)
+    act_fns, search = _build_actors(agent, env, request)
+  except (config_lib.ConfigError, CheckpointError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+  if request.wants_pictures and not render_lib.can_render(env):
+    _drop_pictures(args, env, failed)
+
+  batch_size = min(args.batch_size or args.episodes, args.episodes)
+  report = _report_header(request, agent, env, episode_length, batch_size, search)
+  print(
+    f"evaluating {env.name} from {agent.checkpoint}: {args.episodes} episodes of up to "
+    f"{episode_length} steps per actor ({', '.join(request.actors)})",
+    flush=True,
+  )
+  frames = _run_actors(env, act_fns, request, batch_size, report)
+  out = args.out or default_out(os.path.dirname(request.directory), request.step)
+  header = f"{env.name}, step {request.step}, {args.episodes} episodes, seed {args.seed}"
+  print(_table(report, header))
+  if not _write_results(out, report):
     return 1
 
   # ---- pictures: a failure here leaves the results written and exits with code 3 ----
   pictures = {}
   if frames is not None:
-    pictured = report["pictured"]
-    title = (
-      f"{env.name} · {pictured['actor']} · checkpoint {step} · return "
-      f"{pictured['return']:.1f} over {pictured['length']} steps"
-    )
-    dt = float(env.dt)
-    if args.render:
-      try:
-        pictures["html"] = render_lib.save_html(
-          args.render, env.sys, frames, dt, title, args.viewer
-        )
-        print(f"viewer: {pictures['html']} ({args.viewer}, {frames.num_frames} frames)")
-      except Exception as e:  # a picture must not lose the results above
-        picture_failed(f"--render {args.render}", e)
-    if args.video:
-      try:
-        pictures["video"] = render_lib.write_video(
-          args.video, env.sys.mj_model, frames, dt, *video_size
-        )
-        print(
-          f"video: {pictures['video']['path']} ({pictures['video']['frames']} frames at "
-          f"{pictures['video']['fps']:.1f} fps)"
-        )
-      except Exception as e:
-        picture_failed(f"--video {args.video}", e)
-  if pictures or failed_pictures:
-    report["pictures"] = {**pictures, "errors": failed_pictures}
+    pictures = _make_pictures(request, env, frames, report["pictured"], failed)
+  if pictures or failed:
+    report["pictures"] = {**pictures, "errors": failed}
     _write_json(out, report)
   print(f"results: {os.path.abspath(out)}")
-  return EXIT_PICTURE_FAILED if failed_pictures else 0
+  return EXIT_PICTURE_FAILED if failed else 0
 
 
 if __name__ == "__main__":
