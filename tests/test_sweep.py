@@ -321,7 +321,7 @@ def test_report_of_vmapped_and_resumed_runs(tmp_path):
     "report.json",
   ]
   table = open(paths[1]).read()
-  assert "| point | ours | 3 | -6.00 | -5.00 | -4.00 |" in table
+  assert "| point | ours | 0-2 | 3 | -6.00 | -5.00 | -4.00 |" in table
 
 
 def test_single_program_run_resumes_from_its_checkpoint(tmp_path):

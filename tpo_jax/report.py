@@ -44,6 +44,10 @@ from tpo_jax.stats import (
 )
 
 RETURN_KEY = "train/return"
+# The deterministic policy (its mean action) on the evaluation episodes, the same key for both
+# branches: the policy's own return, where TPO's train/return is played by the search.
+EVAL_KEY = "eval/return"
+METRICS = (RETURN_KEY, EVAL_KEY)
 ALGOS = ("ppo", "tpo")
 # Axis names as the paper writes them, for legends.
 SYMBOLS = {"switch_ratio": "ρ", "num_actions": "K", "num_simulations": "S"}
@@ -90,6 +94,15 @@ class Result:
   device: str
   curves: dict  # algo -> (env_steps [R], train/return [R])
   finals: dict  # algo -> final train/return, for finished branches only
+  # algo -> final eval/return (final_metrics.json's evaluation), finished branches only
+  eval_finals: dict = dataclasses.field(default_factory=dict)
+  # The seeds trained together in this run's program (a vmapped `seeds0_1_2_3_4` folder); ()
+  # for a one-seed run: every one-seed run of a grid point is one seed set.
+  seed_set: tuple = ()
+
+  def final(self, metric: str) -> dict:
+    """algo -> the final value of `metric` (RETURN_KEY or EVAL_KEY)."""
+    return self.finals if metric == RETURN_KEY else self.eval_finals
 
   @property
   def switch_steps(self) -> int:
@@ -164,13 +177,14 @@ def load_results(results_dir: str) -> list[Result]:
       ]
     else:
       keys = [(f"{seeds[0]}-{seeds[-1]} (mean of {len(seeds)})", RETURN_KEY)]
+    done = [  # finished branches only (`run_dir.branch_done`)
+      (a, d) for a, (_, d) in sources.items() if run_dir_lib.branch_done(d, config.num_iterations)
+    ]
     for seed, key in keys:
       curves = {a: _curve(rows, key) for a, (rows, _) in sources.items() if rows}
-      finals = {  # finished branches only (`run_dir.branch_done`)
-        a: _final(os.path.join(d, run_dir_lib.FINAL), key)
-        for a, (_, d) in sources.items()
-        if run_dir_lib.branch_done(d, config.num_iterations)
-      }
+      finals = {a: _final(os.path.join(d, run_dir_lib.FINAL), key) for a, d in done}
+      eval_key = EVAL_KEY + key[len(RETURN_KEY) :]  # eval/return or eval/return/seed<i>
+      evals = {a: _final(os.path.join(d, run_dir_lib.FINAL), eval_key) for a, d in done}
       results.append(
         Result(
           env=record["env"],
@@ -182,6 +196,8 @@ def load_results(results_dir: str) -> list[Result]:
           device=record.get("device", "?"),
           curves=curves,
           finals={a: v for a, v in finals.items() if v is not None},
+          eval_finals={a: v for a, v in evals.items() if v is not None},
+          seed_set=tuple(seeds) if len(seeds) > 1 else (),
         )
       )
   if not results:
@@ -242,21 +258,47 @@ def _pretty(point: dict) -> str:
   return ", ".join(f"{SYMBOLS.get(k, k)}={v}" for k, v in point.items()) or "base"
 
 
-def _footer(results: list[Result]) -> str:
-  """The device, the batch and the solver settings, as every figure should name them."""
-  configs = [r.config for r in results]
-  c = configs[0]
+def _settings(configs: list[config_lib.Config]) -> dict[str, str]:
+  """One env's settings as the footer names them; a setting its runs disagree on is 'varied'."""
 
-  def setting(symbol, field):
-    values = sorted({getattr(x, field) for x in configs})
-    return f"{symbol}={values[0]}" if len(values) == 1 else f"{symbol} varied"
+  def one(field, show):
+    # The search's settings live in Config.search (flat in config.json and on the CLI).
+    values = {getattr(c.search if hasattr(c.search, field) else c, field) for c in configs}
+    return show(values.pop()) if len(values) == 1 else "varied"
 
-  return (
-    f"device: {', '.join(sorted({r.device for r in results}))} | preset {c.preset} | "
-    f"batch {c.num_envs} envs x {c.unroll_length} steps | "
-    f"{setting('K', 'num_actions')} {setting('S', 'num_simulations')} "
-    f"{setting('ρ', 'switch_ratio')} | {c.total_steps:,} steps per seed"
-  )
+  batch = {(c.num_envs, c.unroll_length) for c in configs}
+  return {
+    "preset": "preset " + one("preset", str),
+    "batch": "batch {} envs x {} steps".format(*batch.pop()) if len(batch) == 1 else "batch varied",
+    "K": "K=" + one("num_actions", str),
+    "S": "S=" + one("num_simulations", str),
+    "ρ": "ρ=" + one("switch_ratio", str),
+    "steps": one("total_steps", lambda v: f"{v:,}") + " steps per seed",
+  }
+
+
+def _footer(results: list[Result], envs: list[str] | None = None) -> str:
+  """The device, the batch and the solver settings, as every figure should name them.
+
+  A setting every env shares is named once; one the envs differ in (the batch layout: `ENV_DIFFS`
+  gives mountaincar 32 envs x 64 steps, pendulum 128 x 16) is named per env."""
+  envs = [
+    e for e in envs or dict.fromkeys(r.env for r in results) if any(r.env == e for r in results)
+  ]
+  per_env = {e: _settings([r.config for r in results if r.env == e]) for e in envs}
+  shared, own = [], []
+  for name in ("preset", "batch", "K", "S", "ρ", "steps"):
+    values = {e: v[name] for e, v in per_env.items()}
+    if len(set(values.values())) == 1:
+      shared.append(next(iter(values.values())))
+    else:
+      own.append(name)
+  parts = [f"device: {', '.join(sorted({r.device for r in results}))}", *shared]
+  if own:
+    parts.append(
+      "per env: " + "; ".join(f"{e} " + " ".join(per_env[e][n] for n in own) for e in envs)
+    )
+  return " | ".join(parts)
 
 
 def _panels(num: int):
@@ -314,7 +356,7 @@ def plot_curves(results: list[Result], envs: list[str], title: str, path: str) -
         label=f"switch ρ={runs[0].config.switch_ratio:g}",
       )
     ax.set_title(env)
-  _finish(plt, fig, axes, title, _footer(results), path)
+  _finish(plt, fig, axes, title, _footer(results, envs), path)
 
 
 def plot_ablation(results: list[Result], envs: list[str], title: str, path: str) -> None:
@@ -341,32 +383,114 @@ def plot_ablation(results: list[Result], envs: list[str], title: str, path: str)
     if len(switches) == 1:
       ax.axvline(switches.pop(), color="0.3", linestyle="--", linewidth=1, label="switch")
     ax.set_title(f"({chr(ord('a') + i)}) {env}")
-  _finish(plt, fig, axes, title, _footer(results), path)
+  _finish(plt, fig, axes, title, _footer(results, envs), path)
 
 
 # ------------------------------------------------------------------------------------------------
 # Tables.
 
 
-def _fmt(x: float | None, signed: bool = False) -> str:
+def _fmt(x: float | None, signed: bool = False, decimals: int = 2) -> str:
   if x is None or not math.isfinite(x):
     return "–"
-  return f"{x:+.2f}" if signed else f"{x:.2f}"
+  return f"{x:+.{decimals}f}" if signed else f"{x:.{decimals}f}"
 
 
-def _finals(group: list[Result], algo: str) -> np.ndarray:
-  return np.array([r.finals[algo] for r in group if algo in r.finals])
+def _decimals(values) -> int:
+  """Two decimals, or enough for two significant digits of the largest value: mountaincar's
+  returns are a few hundredths, where -0.00 against -0.01 would hide the comparison."""
+  finite = [abs(v) for v in np.ravel(np.asarray(values, dtype=float)) if math.isfinite(v) and v]
+  return 2 if not finite else min(6, max(2, 1 - math.floor(math.log10(max(finite)))))
+
+
+def _finals(group: list[Result], algo: str, metric: str = RETURN_KEY) -> np.ndarray:
+  return np.array([r.final(metric)[algo] for r in group if algo in r.final(metric)])
+
+
+def _span(seeds) -> str:
+  """0-4 for a run of consecutive seeds, else 0,3,7."""
+  try:
+    values = sorted({int(s) for s in seeds})
+  except ValueError:
+    return ",".join(map(str, seeds))
+  if len(values) > 1 and values == list(range(values[0], values[-1] + 1)):
+    return f"{values[0]}-{values[-1]}"
+  return ",".join(map(str, values))
+
+
+def _seed_sets(group: list[Result]) -> list[tuple[str, list[Result]]]:
+  """(label, results): one per seed set (a vmapped run's folder, `seeds0_1_2_3_4`, or all one-seed
+  runs together), by first seed; then, with several, all of them together ("0-4 + 1000-1004")."""
+  sets: dict[tuple, list[Result]] = {}
+  for r in group:
+    sets.setdefault(r.seed_set, []).append(r)
+
+  def first(item):
+    seeds = item[0] or tuple(r.seed for r in item[1])
+    try:
+      return (0, min(int(s) for s in seeds))
+    except ValueError:
+      return (1, 0)
+
+  out = [(_span(k or [r.seed for r in v]), v) for k, v in sorted(sets.items(), key=first)]
+  if len(out) > 1:
+    out.append((" + ".join(label for label, _ in out), group))
+  return out
+
+
+def _paired(group: list[Result], metric: str) -> dict:
+  """Each seed's TPO branch against its own PPO twin (pair mode: the TPO branch starts from that
+  seed's PPO checkpoint): wins (TPO above), ties and pairs."""
+  pairs = [
+    (r.final(metric)["tpo"], r.final(metric)["ppo"])
+    for r in group
+    if r.mode == "pair" and all(a in r.final(metric) for a in ALGOS)
+  ]
+  return {
+    "wins": sum(t > p for t, p in pairs),
+    "ties": sum(t == p for t, p in pairs),
+    "n": len(pairs),
+  }
+
+
+def _fmt_paired(paired: dict) -> str:
+  if not paired["n"]:
+    return "–"
+  ties = paired["ties"]
+  return f"{paired['wins']}/{paired['n']}" + (
+    f" ({ties} tie{'s' if ties > 1 else ''})" if ties else ""
+  )
+
+
+def _counts(group: list[Result], algos: list[str]) -> tuple[dict, str]:
+  counts = {a: len(_finals(group, a)) for a in algos}
+  text = (
+    "/".join(str(counts[a]) for a in algos)
+    if len(set(counts.values())) > 1
+    else str(counts[algos[0]])
+  )
+  return counts, text
+
+
+# Column names: TPO's train/return is the search's play, not the policy's (see the report's text).
+TPO_TRAIN = "TPO (played by the search)"
+METRIC_NAMES = {
+  RETURN_KEY: "train/return (TPO: played by the search)",
+  EVAL_KEY: "eval/return (policy mean, both)",
+}
 
 
 def table3(results: list[Result], envs: list[str]) -> tuple[list[str], list[dict]]:
-  """Markdown lines and rows: min, avg and max over seeds of the final return, per algorithm."""
+  """Markdown lines and rows: min, avg and max over seeds of the final train/return, per algorithm,
+  one row per seed set (and all sets together when there are several)."""
   algos = [a for a in ALGOS if any(a in r.finals or a in r.curves for r in results)]
   both = len(algos) == 2
   labels = _labels(results)
   head = ["Env", "Run"] if len(labels) > 1 else ["Env", "Source"]
-  head.append("Seeds")
+  head += ["Seed set", "Seeds"]
+  names = {"ppo": "PPO", "tpo": "TPO (search)"}
   for stat in ("Min", "Avg", "Max"):
-    head += [f"{stat} {a.upper()}" for a in algos] + ([f"{stat} Δ"] if both else [])
+    head += [f"{stat} {names[a]}" for a in algos] + ([f"{stat} Δ"] if both else [])
   lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
   rows = []
   for env in envs:
@@ -374,29 +498,25 @@ def table3(results: list[Result], envs: list[str]) -> tuple[list[str], list[dict
       group = [r for r in results if r.env == env and r.label == label]
       if not group:
         continue
-      finals = {a: _finals(group, a) for a in algos}
-      counts = {a: len(v) for a, v in finals.items()}
-      cells = [
-        env,
-        "ours" if len(labels) == 1 else _pretty(group[0].point),
-        "/".join(str(counts[a]) for a in algos)
-        if len(set(counts.values())) > 1
-        else str(counts[algos[0]]),
-      ]
-      row = {"env": env, "point": group[0].point, "seeds": counts}
-      for stat, fn in (("min", np.min), ("avg", np.mean), ("max", np.max)):
-        values = {a: float(fn(v)) if len(v) else None for a, v in finals.items()}
-        cells += [_fmt(values[a]) for a in algos]
-        row.update({f"{stat}_{a}": values[a] for a in algos})
-        if both:
-          delta = None if None in values.values() else values["tpo"] - values["ppo"]
-          cells.append(_fmt(delta, signed=True))
-          row[f"{stat}_delta"] = delta
-      lines.append("| " + " | ".join(cells) + " |")
-      rows.append(row)
+      places = _decimals([_finals(group, a) for a in algos if len(_finals(group, a))] or [0])
+      for seed_set, members in _seed_sets(group):
+        finals = {a: _finals(members, a) for a in algos}
+        counts, count_text = _counts(members, algos)
+        cells = [env, "ours" if len(labels) == 1 else _pretty(group[0].point), seed_set, count_text]
+        row = {"env": env, "point": group[0].point, "seed_set": seed_set, "seeds": counts}
+        for stat, fn in (("min", np.min), ("avg", np.mean), ("max", np.max)):
+          values = {a: float(fn(v)) if len(v) else None for a, v in finals.items()}
+          cells += [_fmt(values[a], decimals=places) for a in algos]
+          row.update({f"{stat}_{a}": values[a] for a in algos})
+          if both:
+            delta = None if None in values.values() else values["tpo"] - values["ppo"]
+            cells.append(_fmt(delta, signed=True, decimals=places))
+            row[f"{stat}_delta"] = delta
+        lines.append("| " + " | ".join(cells) + " |")
+        rows.append(row)
     if env in PAPER_TABLE3:
       paper = PAPER_TABLE3[env]
-      cells = [env, f"paper ({PAPER_NAMES[env]})", "5"]
+      cells = [env, f"paper ({PAPER_NAMES[env]})", "–", "5"]
       for s in range(3):
         mn = dict(zip(("ppo", "tpo", "delta"), paper[3 * s : 3 * s + 3], strict=True))
         cells += [_fmt(mn[a]) for a in algos] + ([_fmt(mn["delta"], signed=True)] if both else [])
@@ -404,92 +524,158 @@ def table3(results: list[Result], envs: list[str]) -> tuple[list[str], list[dict
   return lines, rows
 
 
-def aggregates(results: list[Result], envs: list[str]) -> tuple[list[str], dict]:
-  """IQM and mean with stratified-bootstrap 95% CIs; P(TPO > PPO) where both ran."""
-  algos = [a for a in ALGOS if any(a in r.finals for r in results)]
+def _ci(
+  values: list[np.ndarray], statistic, decimals: int = 2, name: str = "value"
+) -> tuple[str, dict | None]:
+  """'point [low, high]' and its numbers ({name: point, "low", "high"}); '–' and None when a
+  group is empty."""
+  if not values or min(map(len, values)) == 0:
+    return "–", None
+  point, low, high = bootstrap_ci(values, statistic)
+  text = "{:.{d}f} [{:.{d}f}, {:.{d}f}]".format(point, low, high, d=decimals)
+  return text, {name: point, "low": low, "high": high}
+
+
+def _metrics(results: list[Result]) -> list[str]:
+  """The metrics some run has a final value of (eval/return only where an evaluation ran)."""
+  return [m for m in METRICS if any(r.final(m) for r in results)]
+
+
+# Per-env column names: TPO's train/return is the search's play, its eval/return the policy's.
+COLUMNS = {
+  (RETURN_KEY, "ppo"): "train/return PPO IQM [95% CI]",
+  (RETURN_KEY, "tpo"): f"train/return {TPO_TRAIN} IQM [95% CI]",
+  (EVAL_KEY, "ppo"): "eval/return PPO IQM [95% CI] (policy mean)",
+  (EVAL_KEY, "tpo"): "eval/return TPO IQM [95% CI] (policy mean)",
+}
+
+
+def _compare(
+  scores: dict, paired: dict, algos: list[str], statistics, decimals: int = 2
+) -> tuple[list[str], dict]:
+  """Cells and numbers of one metric: `statistics` of each algo's scores (algo -> [per-env
+  arrays]), then with both algos P(TPO > PPO) and the paired win rate."""
+  cells, numbers = [], {}
+  for a in algos:
+    for i, statistic in enumerate(statistics):
+      text, value = _ci(scores[a], statistic, decimals, "iqm")
+      cells.append(text)
+      if i == 0 and value is not None:
+        numbers[a] = value
+  if len(algos) == 2:
+    text, p = _ci(scores["tpo"] + scores["ppo"], probability_of_improvement, name="p")
+    cells += [text, _fmt_paired(paired)]
+    numbers.update({"paired": paired, **({"p_tpo_gt_ppo": p} if p is not None else {})})
+  return cells, numbers
+
+
+def _per_env(results, envs, algos, metrics) -> tuple[list[str], list[dict]]:
   labels = _labels(results)
-  out: dict = {"per_env": [], "across_envs": []}
-
-  def ci(values, statistic):
-    return (
-      "–"
-      if not values or min(map(len, values)) == 0
-      else "{:.2f} [{:.2f}, {:.2f}]".format(*bootstrap_ci(values, statistic))
-    )
-
   one = len(labels) == 1  # no Run column for a sweep without axes
-  head = ["Env"] + ([] if one else ["Run"]) + [f"{a.upper()} IQM [95% CI]" for a in algos]
-  head += ["P(TPO > PPO) [95% CI]"] if len(algos) == 2 else []
+  head = ["Env"] + ([] if one else ["Run"]) + ["Seed set", "Seeds"]
+  for m in metrics:
+    head += [COLUMNS[m, a] for a in algos]
+    short = m.split("/")[0]
+    head += [f"{short}: P(TPO > PPO) [95% CI]", f"{short}: TPO > own PPO twin"] * (len(algos) == 2)
   lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+  entries = []
   for env in envs:
     for label in labels:
       group = [r for r in results if r.env == env and r.label == label]
-      if not group:
-        continue
-      finals = {a: _finals(group, a) for a in algos}
-      cells = [env] + ([] if one else [_pretty(group[0].point)])
-      cells += [ci([finals[a]], pooled_iqm) for a in algos]
-      if len(algos) == 2:
-        cells.append(ci([finals["tpo"], finals["ppo"]], probability_of_improvement))
-      lines.append("| " + " | ".join(cells) + " |")
-      out["per_env"].append(
-        {
-          "env": env,
-          "point": group[0].point,
-          **{
-            a: dict(zip(("iqm", "low", "high"), bootstrap_ci([finals[a]], pooled_iqm), strict=True))
-            for a in algos
-            if len(finals[a])
-          },
-        }
-      )
-  # Across envs: scores normalised per env by the paper's PPO average (ours where the paper has
-  # no number), so that one IQM pools envs of very different scales.
-  references = {}
-  for env in envs:
-    ours = _finals([r for r in results if r.env == env], "ppo")
-    if env in PAPER_PPO_AVG:
-      references[env] = (PAPER_PPO_AVG[env], "paper PPO avg")
-    elif len(ours) and abs(ours.mean()) > 0:
-      references[env] = (abs(float(ours.mean())), "our PPO mean")
-  pooled = [e for e in envs if e in references]
+      places = {m: _decimals([_finals(group, a, m) for a in algos] or [0]) for m in metrics}
+      for seed_set, members in _seed_sets(group) if group else []:
+        counts, count_text = _counts(members, algos)
+        cells = [env] + ([] if one else [_pretty(group[0].point)]) + [seed_set, count_text]
+        entry = {"env": env, "point": group[0].point, "seed_set": seed_set, "seeds": counts}
+        for m in metrics:
+          scores = {a: [_finals(members, a, m)] for a in algos}
+          paired = _paired(members, m)
+          metric_cells, entry[m] = _compare(scores, paired, algos, [pooled_iqm], places[m])
+          cells += metric_cells
+        lines.append("| " + " | ".join(cells) + " |")
+        entries.append(entry)
+  return lines, entries
+
+
+def _references(results, envs, metrics) -> dict:
+  """metric -> env -> (scale, source): the paper's PPO average, else our PPO mean of that metric."""
+  references: dict = {m: {} for m in metrics}
+  for m in metrics:
+    for env in envs:
+      ours = _finals([r for r in results if r.env == env], "ppo", m)
+      if env in PAPER_PPO_AVG:
+        references[m][env] = (PAPER_PPO_AVG[env], "paper PPO avg")
+      elif len(ours) and abs(ours.mean()) > 0:
+        references[m][env] = (abs(float(ours.mean())), "our PPO mean")
+  return references
+
+
+def _pooled_sets(results: list[Result], label: str, pooled: list[str]) -> list[tuple[str, dict]]:
+  """(seed set, env -> results): the seed sets every env has, then all seeds where none of those
+  is all of them."""
+  by_env = {
+    e: dict(_seed_sets([r for r in results if r.label == label and r.env == e])) for e in pooled
+  }
+  if not all(by_env.values()):
+    return []
+  common = [s for s in by_env[pooled[0]] if all(s in by_env[e] for e in pooled)]
+  rows = [(s, {e: by_env[e][s] for e in pooled}) for s in common]
+  every = {e: [r for r in results if r.label == label and r.env == e] for e in pooled}
+  if not any(all(len(m[e]) == len(every[e]) for e in pooled) for _, m in rows):
+    rows.append(("all seeds", every))
+  return rows
+
+
+def _across_envs(results, envs, algos, metrics) -> tuple[list[str], list[dict]]:
+  """Scores normalised per env by a reference (`_references`), so that one IQM pools envs of
+  very different scales."""
+  references = _references(results, envs, metrics)
+  pooled = [e for e in envs if all(e in references[m] for m in metrics)]
   if len(pooled) < 2:
-    return lines, out
-  refs = "; ".join(f"{e}: {references[e][1]} {references[e][0]:.2f}" for e in pooled)
-  lines += [
+    return [], []
+  labels = _labels(results)
+  one = len(labels) == 1
+  refs = "; ".join(
+    f"{m}: " + ", ".join(f"{e} {references[m][e][1]} {references[m][e][0]:.3g}" for e in pooled)
+    for m in metrics
+  )
+  lines = [
     "",
-    f"Across envs ({', '.join(pooled)}): final returns divided by each env's "
-    f"reference ({refs}), pooled; CIs resample seeds within each env.",
+    f"Across envs ({', '.join(pooled)}): final returns divided by each env's reference of the "
+    f"same metric ({refs}), pooled; CIs resample seeds within each env. The paired win rate "
+    "counts every env's seeds.",
     "",
   ]
-  head = ([] if one else ["Run"]) + [
-    f"{a.upper()} {s} [95% CI]" for a in algos for s in ("IQM", "mean")
-  ]
-  head += ["P(TPO > PPO) [95% CI]"] if len(algos) == 2 else []
+  head = ([] if one else ["Run"]) + ["Seed set", "Metric"]
+  head += [f"{a.upper()} {s} [95% CI]" for a in algos for s in ("IQM", "mean")]
+  head += ["P(TPO > PPO) [95% CI]", "TPO > own PPO twin"] * (len(algos) == 2)
   lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+  entries = []
   for label in labels:
-    group = [r for r in results if r.label == label and r.env in references]
-    scores = {
-      a: [_finals([r for r in group if r.env == e], a) / references[e][0] for e in pooled]
-      for a in algos
-    }
-    cells = [] if one else [_pretty(group[0].point)]
-    for a in algos:
-      cells += [ci(scores[a], pooled_iqm), ci(scores[a], pooled_mean)]
-    if len(algos) == 2:
-      cells.append(ci(scores["tpo"] + scores["ppo"], probability_of_improvement))
-    lines.append("| " + " | ".join(cells) + " |")
-    out["across_envs"].append(
-      {
-        "point": group[0].point,
-        **{
-          a: dict(zip(("iqm", "low", "high"), bootstrap_ci(scores[a], pooled_iqm), strict=True))
-          for a in algos
-          if min(map(len, scores[a])) > 0
-        },
-      }
-    )
-  return lines, out
+    point = next(r.point for r in results if r.label == label)
+    for seed_set, members in _pooled_sets(results, label, pooled):
+      for m in metrics:
+        scores = {
+          a: [_finals(members[e], a, m) / references[m][e][0] for e in pooled] for a in algos
+        }
+        paired = [_paired(members[e], m) for e in pooled]
+        paired = {k: sum(x[k] for x in paired) for k in ("wins", "ties", "n")}
+        cells, numbers = _compare(scores, paired, algos, [pooled_iqm, pooled_mean])
+        cells = ([] if one else [_pretty(point)]) + [seed_set, METRIC_NAMES[m]] + cells
+        lines.append("| " + " | ".join(cells) + " |")
+        entries.append({"point": point, "seed_set": seed_set, "metric": m, **numbers})
+  return lines, entries
+
+
+def aggregates(results: list[Result], envs: list[str]) -> tuple[list[str], dict]:
+  """Per env and seed set, for train/return and eval/return: IQM with stratified-bootstrap 95%
+  CIs; where both ran, P(TPO > PPO) over all pairs of seeds and the paired win rate (each seed's
+  TPO branch against its own PPO twin). Then the same across envs, normalised."""
+  algos = [a for a in ALGOS if any(a in r.finals for r in results)]
+  metrics = _metrics(results)
+  lines, per_env = _per_env(results, envs, algos, metrics)
+  across_lines, across = _across_envs(results, envs, algos, metrics)
+  return lines + across_lines, {"per_env": per_env, "across_envs": across}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -528,17 +714,30 @@ def write_report(results_dir: str) -> list[str]:
   table_lines, table_rows = table3(results, envs)
   agg_lines, agg = aggregates(results, envs)
   both = all(any(a in r.finals for r in results) for a in ALGOS)
+  has_tpo = any("tpo" in r.finals for r in results)
+  has_eval = EVAL_KEY in _metrics(results)
   doc = [
     f"# {name}: final return (Table 3 layout)",
     "",
-    f"Final `{RETURN_KEY}` (mean return of the last 100 training episodes) of each seed; "
-    "min, avg and max over the finished seeds"
+    f"Final `{RETURN_KEY}` (mean return of the last 100 training episodes, the paper's metric) of "
+    "each seed; min, avg and max over the finished seeds"
     + ("; Δ = TPO − PPO of each column" if both else "")
-    + ". Paper rows: Table 3 (Gym v2, "
-    "4M steps, ρ = 0.5, K = S = 32, 5 seeds), copied for comparison; the envs here are MJX "
-    "ports.",
+    + "; one row per seed set (the seeds trained together in one vmapped run), and all sets "
+    "together where there are several. Paper rows: Table 3 (Gym v2, 4M steps, ρ = 0.5, "
+    "K = S = 32, 5 seeds), copied for comparison; the MuJoCo envs here are MJX ports.",
     "",
-    f"Settings: {_footer(results)}.",
+    *(
+      [
+        "TPO's `train/return` is played by the tree search, which steps the true simulator "
+        "many times per real step; PPO's by its sampling policy. The policy each branch ends "
+        f"with is compared by `{EVAL_KEY}` below: the deterministic policy (its mean action) on "
+        "the same evaluation episodes in both branches.",
+        "",
+      ]
+      if has_tpo
+      else []
+    ),
+    f"Settings: {_footer(results, envs)}.",
     "",
     *table_lines,
     "",
@@ -547,7 +746,15 @@ def write_report(results_dir: str) -> list[str]:
     "IQM: the mean of the middle 50% of seeds' final returns (Agarwal et al., 2021). 95% "
     f"CIs: percentile stratified bootstrap, {BOOTSTRAP_REPS} resamples of the seeds."
     + (
-      " P(TPO > PPO): the chance that a TPO seed beats a PPO seed (ties count half)."
+      f" `{RETURN_KEY}`: as above (TPO's played by the search)."
+      + (f" `{EVAL_KEY}`: the final evaluation of the deterministic policy." if has_eval else "")
+      if has_tpo
+      else ""
+    )
+    + (
+      " P(TPO > PPO): the chance that a TPO seed beats a PPO seed, over all pairs (ties count "
+      "half). TPO > own PPO twin: the seeds whose TPO branch ends above its own PPO branch "
+      "(the same seed; the TPO branch starts from that seed's PPO checkpoint), of the pairs."
       if both
       else ""
     ),
