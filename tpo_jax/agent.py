@@ -69,13 +69,14 @@ def _load_fields(raw: dict, meta: dict, where: str):
   return sizes, params, obs_stats, reward_stats
 
 
-def load_agent(path: str, meta: dict | None = None) -> Agent:
+def load_agent(path: str, meta: dict | None = None, seed_index: int = 0) -> Agent:
   """Rebuilds config, networks, parameters and normalisers from a run, checkpoints or step folder.
 
   The one checkpoint -> agent loader (`load_policy` and the evaluate CLI). The step is verified
   once (`checkpoint.read_meta`), or not again when `meta` is what that returned for `path`.
   Raises CheckpointError (one line) for anything unusable: missing, incomplete, corrupt, or not
-  holding a policy of the sizes its config names. A vmapped-seeds run gives its first seed.
+  holding a policy of the sizes its config names. A vmapped-seeds run gives its seed number
+  `seed_index` (0: the first, config.seed).
   """
   if meta is None:
     directory, step, meta = checkpoint_lib.read_meta(path)
@@ -91,9 +92,13 @@ def load_agent(path: str, meta: dict | None = None) -> Agent:
     raise CheckpointError(f"checkpoint {where} has an unusable config: {e}") from None
   sizes, params, obs_stats, reward_stats = _load_fields(raw, meta, where)
   networks = networks_lib.make_networks(*sizes, config.hidden_sizes, config.init_std)
-  if config.num_seeds > 1:  # a vmapped-seeds run: take the first seed
+  if not 0 <= seed_index < config.num_seeds:
+    raise CheckpointError(
+      f"checkpoint {where} holds {config.num_seeds} seed(s); seed_index {seed_index} is not one"
+    )
+  if config.num_seeds > 1:  # a vmapped-seeds run: take one seed
     params, obs_stats, reward_stats = jax.tree.map(
-      lambda x: x[0], (params, obs_stats, reward_stats)
+      lambda x: x[seed_index], (params, obs_stats, reward_stats)
     )
   expected = jax.eval_shape(networks.init, jax.random.PRNGKey(0))
   shapes = lambda tree: sorted(
