@@ -111,3 +111,51 @@ def test_mountaincar_reaching_the_goal_terminates():
       break
   assert float(s.terminated) == 1.0 and float(s.truncated) == 0.0
   assert float(s.reward) > 99.0 and float(s.obs[0]) >= 0.45
+
+
+def test_the_solver_settings_reach_the_mjx_model():
+  """config -> envs.for_config -> the model's static solver options (no compile)."""
+  from tpo_jax import config as config_lib
+
+  hopper = config_lib.make("hopper")
+  assert (hopper.solver_iterations, hopper.solver_ls_iterations) == (1, 4)  # ENV_DIFFS
+  assert envs.solver_of(envs.for_config(hopper)) == (1, 4)
+  xml = config_lib.make("hopper", overrides={"solver_iterations": 0, "solver_ls_iterations": 0})
+  assert envs.solver_of(envs.for_config(xml)) == (4, 50)  # brax's hopper.xml
+  assert envs.solver_of(envs.load("hopper", None, (2, 0))) == (2, 50)  # 0 keeps the XML's
+  assert envs.solver_of(envs.load("point")) is None
+  assert envs.solver_of(envs.load("pendulum", None, (1, 4))) is None  # no solver: ignored
+
+
+def test_importing_the_package_sets_the_cpu_scheduler_flag():
+  """XLA:CPU's concurrency-optimized scheduler deadlocked vmapped seeds of hopper at solver 1 /
+  ls 4 (tpo_jax/__init__.py); the flag must be in XLA_FLAGS before the CPU backend starts."""
+  import os
+
+  import tpo_jax  # noqa: F401
+
+  assert "--xla_cpu_enable_concurrency_optimized_scheduler=false" in os.environ["XLA_FLAGS"]
+
+
+@pytest.mark.mjx
+def test_two_vmapped_hopper_seeds_initialise_at_solver_1():
+  """The deadlock's own case, in a child process so that a regression fails instead of hanging:
+  train_step's init of 2 vmapped seeds on hopper at solver 1 / ls 4 (never returned without the
+  scheduler flag; about 15 s with it)."""
+  import subprocess
+  import sys
+
+  code = (
+    "import jax\n"
+    "from tpo_jax import config, envs, train_step\n"
+    "c = config.make('hopper', overrides=dict(num_seeds=2, num_envs=8, unroll_length=4,"
+    " minibatch_size=16))\n"
+    "init, _ = train_step.make_train_step(c, envs.for_config(c), ('ppo',))\n"
+    "s = jax.jit(jax.vmap(init))(jax.random.split(jax.random.PRNGKey(0), 2))\n"
+    "print(int(jax.device_get(s.iteration).sum()))\n"
+  )
+  done = subprocess.run(
+    [sys.executable, "-c", code], capture_output=True, text=True, timeout=240, check=False
+  )
+  assert done.returncode == 0, done.stderr[-2000:]
+  assert done.stdout.strip().endswith("0")

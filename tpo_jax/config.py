@@ -207,6 +207,11 @@ ENV_DIFFS: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {"num_envs": 32, "unroll_length": 64},
     "smoke": {"episode_length": 32},
   },
+  # MJX solver: brax's hopper.xml asks for 4 iterations / 50 line-search steps; 1 / 4 (what
+  # brax's own MJX ant and humanoid use) is 10x cheaper per step on an H100 and 7x on CPU, and
+  # PPO learns as well on it (docs/fidelity.md, "MJX solver": 3 seeds, 1M steps, judged on the
+  # XML's physics). --solver_iterations 4 --solver_ls_iterations 50 gives the XML's back.
+  "hopper": {"*": {"solver_iterations": 1, "solver_ls_iterations": 4}},
   "point": {
     "*": {"episode_length": 50},
     "paper": {"total_steps": 2048 * 40, "num_envs": 64, "unroll_length": 32},
