@@ -76,20 +76,33 @@ TPO_FIELDS = (
   "tpo_learning_rate",
 ) + tuple(name for name in SearchConfig.field_names() if name != "discount")
 
-# Wall-clock of one batched MJX env step on one H100, in ms, for --dry-run's estimate. MJX's
-# batched step is launch-bound: about the same for 1 or a few thousand envs, so a search step of
-# B x K states costs what a rollout step of B does (see config.PRESETS). point is pure JAX: ~0.
+# Wall-clock of one batched MJX env step on one H100, in ms, for --dry-run's estimate, by task
+# and by (task, (solver iterations, ls_iterations)) where measured. MJX's batched step is
+# launch-bound up to thousands of envs, so a search step of B x K states costs about what a
+# rollout step of B does (see config.PRESETS). Measured (BENCHMARKS.md, 2026-12-15): hopper 10.2
+# ms at 128 envs and 13.7 ms at 2048 with its XML's solver (4 / 50), 1.04 / 1.23 ms at 1 / 4;
+# ant (already 1 / 4 in brax's MJX ant) 57 ms. The others are guesses. point is pure JAX: ~0.
 MS_PER_BATCHED_STEP = {
   "ant": 57.0,
   "humanoid": 110.0,
   "halfcheetah": 60.0,
-  "hopper": 60.0,
+  "hopper": 14.0,
   "swimmer": 60.0,
   "walker2d": 60.0,
   "point": 0.1,
   "pendulum": 0.1,
   "mountaincar": 0.1,
 }
+MS_PER_BATCHED_STEP_SOLVER = {("hopper", (1, 4)): 1.3}
+
+
+def ms_per_batched_step(config: config_lib.Config) -> float:
+  """`MS_PER_BATCHED_STEP` for the config's task, at its solver setting where measured."""
+  solver = (config.solver_iterations, config.solver_ls_iterations)
+  default = MS_PER_BATCHED_STEP.get(config.env, 60.0)
+  return MS_PER_BATCHED_STEP_SOLVER.get((config.env, solver), default)
+
+
 ESTIMATE_DEVICE = "one H100"
 
 # --small: the smoke preset's sizes override the spec's own, so any spec runs on CPU in minutes.
@@ -386,7 +399,7 @@ def estimate(config: config_lib.Config, mode: str) -> Cost:
     + tpo_its * config.unroll_length * (1 + calls_per_decision)
     + evals * config.episode_length
   )
-  ms = MS_PER_BATCHED_STEP.get(config.env, 60.0)
+  ms = ms_per_batched_step(config)
   return Cost(
     ppo_iterations=ppo_its,
     tpo_iterations=tpo_its,
@@ -490,7 +503,8 @@ def print_plan(spec: Spec, runs: list[Run], out: str, file=None) -> None:
       "  " + "  ".join(c.ljust(w) for c, w in zip(r, widths, strict=False)) + "  " + r[-1],
       file=file,
     )
-  ms = ", ".join(f"{e} {MS_PER_BATCHED_STEP.get(e, 60.0):g}" for e in spec.envs)
+  per_env = {run.env: ms_per_batched_step(run.config) for run in runs}
+  ms = ", ".join(f"{e} {v:g}" for e, v in per_env.items())
   print(
     f"total: {len(runs)} runs ({counts['done']} done, {counts['resume']} to resume, "
     f"{counts['new']} new); left to run (resumed ones in full): "
