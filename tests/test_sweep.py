@@ -222,7 +222,10 @@ def test_cost_estimate_by_hand():
   assert cost.env_steps == (1953 + 977) * 2048
   assert cost.search_steps == 977 * 2048 * 32 * 33
   assert cost.batched_steps == 1953 * 16 + 977 * 16 * 34 + 2 * 2 * 1000
-  assert cost.seconds == pytest.approx(cost.batched_steps * 0.060)
+  # hopper's default solver is 1 / 4 (ENV_DIFFS): its measured call cost, not the XML's.
+  assert cost.seconds == pytest.approx(cost.batched_steps * 0.0013)
+  xml = config_lib.make("hopper", overrides={"solver_iterations": 0, "solver_ls_iterations": 0})
+  assert sweep.estimate(xml, "pair").seconds == pytest.approx(cost.batched_steps * 0.014)
   lazy = sweep.estimate(config_lib.make("hopper", overrides={"expand": "lazy"}), "tpo")
   assert lazy.search_steps == 977 * 2048 * 32 and lazy.batched_steps == (
     976 * 16 + 977 * 16 * 33 + 2 * 1000
