@@ -8,7 +8,7 @@ import sys
 import warnings
 
 import pytest
-from cli_child import interrupt_train
+from cli_child import ROOT, interrupt_train
 
 from tpo_jax import checkpoint, cli, evaluate, logger, train
 from tpo_jax import config as config_lib
@@ -180,7 +180,11 @@ def test_ctrl_c_on_a_checkpoint_iteration_saves_once_and_exits_130(tmp_path):
   assert step is not None
   assert f"interrupted: checkpoint {step} saved in {tmp_path / 'int'}" in err
   assert f"a resume continues from checkpoint {step}: " in err
-  assert f"{sys.executable} -m tpo_jax.train --resume --name int --run_dir {tmp_path}" in err
+  # The venv's python, as the child (run from the repository root) prints it.
+  with_python = os.path.relpath(sys.executable, ROOT)
+  if with_python.startswith(".."):
+    with_python = sys.executable
+  assert f"{with_python} -m tpo_jax.train --resume --name int --run_dir {tmp_path}" in err
 
 
 # ---- 5: damaged checkpoints are found before compiling; resume falls back ---------------------
