@@ -812,10 +812,13 @@ def _train_run(args, config, run_dir: str) -> None:
 def main(argv: list[str] | None = None) -> int:
   cli.silence_import_noise()
   # ---- checks that need no compile; nothing is created before the run is accepted ----
+  argv = sys.argv[1:] if argv is None else argv
   try:
-    args, config = parse(sys.argv[1:] if argv is None else argv)
-    if args.distributed or os.environ.get("JAX_COORDINATOR_ADDRESS"):
-      parallel.initialize_distributed()  # before anything else touches jax
+    # Before anything else touches jax: parsing a --resume already reads the run's checkpoints
+    # through orbax, which starts JAX's backend.
+    if "--distributed" in argv or os.environ.get("JAX_COORDINATOR_ADDRESS"):
+      parallel.initialize_distributed()
+    args, config = parse(argv)
     owner = _start(args, config)
   except (config_lib.ConfigError, TrainError, checkpoint_lib.CheckpointError) as e:
     print(f"error: {e}", file=sys.stderr)
