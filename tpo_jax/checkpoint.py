@@ -303,9 +303,13 @@ def check_compatible(meta: dict, expected: dict, path: str) -> None:
       )
 
 
-def restore(path: str, target: Any, expected: dict) -> tuple[Any, dict]:
-  """Restores the full state at `path` into the structure of `target` (a TrainState)."""
-  directory, step, meta = read_meta(path)
+def restore(path: str, target: Any, expected: dict, meta: dict | None = None) -> tuple[Any, dict]:
+  """Restores the full state at `path` into the structure of `target` (a TrainState). `meta`:
+  what `read_meta(path)` returned, if the caller has verified the step already (once per load)."""
+  if meta is None:
+    directory, step, meta = read_meta(path)
+  else:
+    directory, step = resolve(path)
   check_compatible(meta, expected, path)
   abstract = jax.tree.map(lambda x: ocp.utils.to_shape_dtype_struct(_fill_empty(x)), target)
   try:

@@ -525,9 +525,11 @@ def _make_evaluator(config: config_lib.Config, env):
   return evaluate
 
 
-def _build(config: config_lib.Config, env, phases, mesh, source: str | None, expected: dict):
+def _build(
+  config: config_lib.Config, env, phases, mesh, source: str | None, expected: dict, meta=None
+):
   """(state, step_fn): the jitted, sharded train step and its first state (restored from
-  `source` when given)."""
+  `source` when given; `meta` is what `checkpoint.read_meta(source)` returned)."""
   from tpo_jax import train_step as train_step_lib
 
   init_fn, step_fn = train_step_lib.make_train_step(config, env, phases)
@@ -544,7 +546,7 @@ def _build(config: config_lib.Config, env, phases, mesh, source: str | None, exp
   if source:
     # orbax reads each array straight onto this mesh's sharding (the target's), whatever the
     # device count of the run that saved it; device_put also places the zero-size leaves.
-    state, _ = checkpoint_lib.restore(source, state, expected)
+    state, _ = checkpoint_lib.restore(source, state, expected, meta)
     state = jax.device_put(state, shardings)
   return state, step_fn
 
@@ -576,14 +578,16 @@ def train(
   expected = _expected_meta(config, env)
   ckpt_dir = os.path.join(run_dir, "checkpoints")
   source = _resume_source(ckpt_dir, restore) if resume else restore
-  if source:  # verify the files and check the metadata before compiling anything
-    checkpoint_lib.check_compatible(checkpoint_lib.read_meta(source)[2], expected, source)
+  source_meta = None
+  if source:  # verify the files and check the metadata before compiling anything, once
+    source_meta = checkpoint_lib.read_meta(source)[2]
+    checkpoint_lib.check_compatible(source_meta, expected, source)
   # Several processes: process 0 alone writes the run's files; every process saves checkpoints
   # (orbax's multi-process save is collective: each writes its shards, process 0 the rest).
   primary = _is_primary()
   if primary:
     run_dir_lib.make_dirs(run_dir)
-  state, step_fn = _build(config, env, phases, mesh, source, expected)
+  state, step_fn = _build(config, env, phases, mesh, source, expected, source_meta)
   # One program of both phases keeps its switch checkpoint too (--max_to_keep's promise).
   if "ppo" in phases and "tpo" in phases:
     keep_steps = (*keep_steps, config.switch_iteration)
