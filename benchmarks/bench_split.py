@@ -250,17 +250,24 @@ def main() -> None:
   p.add_argument("--seeds", default="1,5", help="comma-separated numbers of vmapped seeds")
   p.add_argument("--phases", default="ppo,tpo")
   p.add_argument("--repeats", type=int, default=5)
-  p.add_argument("--solver_iterations", type=int, default=0)
-  p.add_argument("--solver_ls_iterations", type=int, default=0)
+  p.add_argument(
+    "--solver_iterations",
+    type=int,
+    default=None,
+    help="MJX solver iterations (default: the config's)",
+  )
+  p.add_argument(
+    "--solver_ls_iterations", type=int, default=None, help="line-search iterations (the config's)"
+  )
   p.add_argument("--set", nargs="*", default=[], help="more config overrides, field=value")
   p.add_argument("--label", default="")
   p.add_argument("--out", default=None, help="append JSON lines here")
   args = p.parse_args()
   cli.silence_import_noise(import_mujoco=args.env in envs.MJX_ENVS)
   overrides = dict(kv.split("=", 1) for kv in args.set)
-  overrides.update(
-    solver_iterations=args.solver_iterations, solver_ls_iterations=args.solver_ls_iterations
-  )
+  for name in ("solver_iterations", "solver_ls_iterations"):  # unset: the task's ENV_DIFFS
+    if getattr(args, name) is not None:
+      overrides[name] = getattr(args, name)
   device = jax.devices()[0].device_kind
   rows = []
   for seeds in [int(x) for x in args.seeds.split(",")]:

@@ -37,10 +37,11 @@ for part in "$@"; do
     agreement) timeout 240 python benchmarks/bench_search.py --env $env_name --agreement \
            --parallel 1,2,4,8,16 --batch 256 --out $OUT/agreement_$env_name.json 2>&1 \
            | grep -v -i warn | tail -10 ;;
-    split) read -r it ls <<< "${SOLVER:-0 0}"
+    split) solver=(); [ -n "${SOLVER:-}" ] && { read -r it ls <<< "$SOLVER"; \
+           solver=(--solver_iterations $it --solver_ls_iterations $ls); }
          timeout ${SPLIT_S:-240} python benchmarks/bench_split.py --env $env_name \
-           --seeds ${SEEDS:-1,5} --solver_iterations $it --solver_ls_iterations $ls \
-           --label "solver_${it}_$ls" --out $OUT/split_$env_name.jsonl 2>&1 | grep -v -i warn | tail -24 ;;
+           --seeds ${SEEDS:-1,5} "${solver[@]}" --label "solver_${SOLVER:-default}" \
+           --out $OUT/split_$env_name.jsonl 2>&1 | grep -v -i warn | tail -24 ;;
     train) timeout ${TRAIN_S:-200} python -m tpo_jax.train --env $env_name --mode tpo \
            --total_steps ${STEPS:-8192} --num_evals 0 --run_dir /tmp/runs --name t_$env_name \
            --no-progress ${TRAIN_ARGS:-} 2>&1 | grep -v -i warn | tail -5
