@@ -40,7 +40,7 @@ for part in "$@"; do
     split) solver=(); [ -n "${SOLVER:-}" ] && { read -r it ls <<< "$SOLVER"; \
            solver=(--solver_iterations $it --solver_ls_iterations $ls); }
          timeout ${SPLIT_S:-240} python benchmarks/bench_split.py --env $env_name \
-           --seeds ${SEEDS:-1,5} "${solver[@]}" --label "solver_${SOLVER:-default}" \
+           --seeds ${SEEDS:-1,5} ${solver[@]+"${solver[@]}"} --label "solver_${SOLVER:-default}" \
            --out $OUT/split_$env_name.jsonl 2>&1 | grep -v -i warn | tail -24 ;;
     train) timeout ${TRAIN_S:-200} python -m tpo_jax.train --env $env_name --mode tpo \
            --total_steps ${STEPS:-8192} --num_evals 0 --run_dir /tmp/runs --name t_$env_name \
