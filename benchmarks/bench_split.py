@@ -73,29 +73,15 @@ def _programs(config: config_lib.Config, env: envs.Env):
   P = search_config.parallel_simulations
   rounds = search_config.num_simulations // P + 1
 
-  def ppo_rollout(state):
+  def rollout(state, act_fn):
+    """The iteration's T-step rollout with `act_fn`: its transitions [T, B]."""
+    value_fn = functools.partial(nets.value, state.params)
     return rollout_lib.rollout(
-      env,
-      ts.sampling_actor(nets, state.params),
-      functools.partial(nets.value, state.params),
-      state.obs_stats,
-      state.env_state,
-      state.episodes,
-      state.key,
-      T,
+      env, act_fn, value_fn, state.obs_stats, state.env_state, state.episodes, state.key, T
     )[2]
 
-  def tpo_rollout(state):
-    return rollout_lib.rollout(
-      env,
-      ts.search_actor(config, search_fn, state),
-      functools.partial(nets.value, state.params),
-      state.obs_stats,
-      state.env_state,
-      state.episodes,
-      state.key,
-      T,
-    )[2]
+  ppo_rollout = lambda state: rollout(state, ts.sampling_actor(nets, state.params))
+  tpo_rollout = lambda state: rollout(state, ts.search_actor(config, search_fn, state))
 
   def physics(state, calls: int, width: int):
     """`calls` batched env steps of B x width states copied from the envs, random actions."""
@@ -135,23 +121,10 @@ def _programs(config: config_lib.Config, env: envs.Env):
       target=targets,
     )
 
-  def ppo_sgd(state, data):
-    loss = functools.partial(
-      losses.ppo_loss,
-      networks=nets,
-      clip_eps=config.clip_eps,
-      value_coef=config.value_coef,
-      normalize_advantages=config.normalize_advantages,
-    )
-    return ts._sgd(
-      lambda p, b: loss(p, batch=b),
-      opt,
-      state.params,
-      state.opt_state,
-      data,
-      state.key,
-      config.num_epochs,
-      config.minibatch_size,
+  def updater(loss_fn, optimizer):
+    """(state, data) -> params after the iteration's SGD on `data`."""
+    return lambda state, data: ts.sgd(
+      config, loss_fn, optimizer, state.params, state.opt_state, data, state.key
     )[0]
 
   def tpo_batch(state):
@@ -163,40 +136,20 @@ def _programs(config: config_lib.Config, env: envs.Env):
     data = ts.tpo_data(config, nets, state.params, state.obs_stats, state.reward_stats, replay)
     return ts._merge_replay_and_time(data)
 
-  def tpo_sgd(state, data):
-    loss = functools.partial(
-      losses.tpo_loss,
-      networks=nets,
-      clip_eps=config.clip_eps,
-      value_coef=config.value_coef,
-      sigma_coef=config.sigma_coef,
-      log_sigma=config.log_sigma_loss,
-    )
-    return ts._sgd(
-      lambda p, b: loss(p, batch=b),
-      opt,
-      state.params,
-      state.opt_state,
-      data,
-      state.key,
-      config.num_epochs,
-      config.minibatch_size,
-    )[0]
-
   tpo_opt = ts.make_optimizer(config, config.tpo_learning_rate)
   return {
     "ppo": {
       "iteration": lambda s: ts.ppo_iteration(config, env, nets, opt, s),
       "rollout": ppo_rollout,
       "physics": lambda s: physics(s, T, 1),
-      "sgd": (ppo_batch, ppo_sgd),
+      "sgd": (ppo_batch, updater(ts.ppo_loss_fn(config, nets), opt)),
     },
     "tpo": {
       "iteration": lambda s: ts.tpo_iteration(config, env, nets, tpo_opt, search_fn, s),
       "rollout": tpo_rollout,
       "physics": lambda s: physics(s, T * rounds, P * K),
       "networks": search_networks,
-      "sgd": (tpo_batch, tpo_sgd),
+      "sgd": (tpo_batch, updater(ts.tpo_loss_fn(config, nets), tpo_opt)),
     },
   }
 

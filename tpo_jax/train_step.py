@@ -237,6 +237,38 @@ def _merge_replay_and_time(data):
   return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), data)
 
 
+def ppo_loss_fn(config, networks):
+  """loss(params, batch: PPOBatch) -> (loss, metrics): Eq. (7) with the config's coefficients."""
+  loss = functools.partial(
+    losses.ppo_loss,
+    networks=networks,
+    clip_eps=config.clip_eps,
+    value_coef=config.value_coef,
+    normalize_advantages=config.normalize_advantages,
+  )
+  return lambda params, batch: loss(params, batch=batch)
+
+
+def tpo_loss_fn(config, networks):
+  """loss(params, batch: TPOBatch) -> (loss, metrics): Eq. (9) with the config's coefficients."""
+  loss = functools.partial(
+    losses.tpo_loss,
+    networks=networks,
+    clip_eps=config.clip_eps,
+    value_coef=config.value_coef,
+    sigma_coef=config.sigma_coef,
+    log_sigma=config.log_sigma_loss,
+  )
+  return lambda params, batch: loss(params, batch=batch)
+
+
+def sgd(config, loss_fn, optimizer, params, opt_state, data, key):
+  """`_sgd` with the config's epochs and minibatch size: (params, opt_state, metrics)."""
+  return _sgd(
+    loss_fn, optimizer, params, opt_state, data, key, config.num_epochs, config.minibatch_size
+  )
+
+
 def sampling_actor(networks, params) -> rollout_lib.ActFn:
   """Phase 1's actor: a ~ N(mu_theta(s), sigma_theta(s)), with its log-probability."""
 
@@ -294,22 +326,8 @@ def ppo_iteration(config, env, networks, optimizer, state: TrainState):
     advantage=advantages,
     target=targets,
   )
-  loss_fn = functools.partial(
-    losses.ppo_loss,
-    networks=networks,
-    clip_eps=config.clip_eps,
-    value_coef=config.value_coef,
-    normalize_advantages=config.normalize_advantages,
-  )
-  params, opt_state, sgd_metrics = _sgd(
-    lambda p, b: loss_fn(p, batch=b),
-    optimizer,
-    params,
-    state.opt_state,
-    data,
-    key_sgd,
-    config.num_epochs,
-    config.minibatch_size,
+  params, opt_state, sgd_metrics = sgd(
+    config, ppo_loss_fn(config, networks), optimizer, params, state.opt_state, data, key_sgd
   )
   critic = {"value/explained_variance": losses.explained_variance(tr.value, targets)}
   return _finish(
@@ -359,23 +377,14 @@ def tpo_iteration(config, env, networks, optimizer, search_fn, state: TrainState
   replay = state.replay.push(tr)
   reward_stats = _update_reward_stats(config, state, tr)
   data = tpo_data(config, networks, params, obs_stats, reward_stats, replay)
-  loss_fn = functools.partial(
-    losses.tpo_loss,
-    networks=networks,
-    clip_eps=config.clip_eps,
-    value_coef=config.value_coef,
-    sigma_coef=config.sigma_coef,
-    log_sigma=config.log_sigma_loss,
-  )
-  params, opt_state, sgd_metrics = _sgd(
-    lambda p, b: loss_fn(p, batch=b),
+  params, opt_state, sgd_metrics = sgd(
+    config,
+    tpo_loss_fn(config, networks),
     optimizer,
     params,
     state.opt_state,
     _merge_replay_and_time(data),
     key_sgd,
-    config.num_epochs,
-    config.minibatch_size,
   )
   search_metrics = {
     "search/root_value": jnp.mean(tr.extras["root_value"]),
