@@ -219,7 +219,7 @@ def set_solver(brax_env: Any, iterations: int, ls_iterations: int) -> None:
 
   MJX's `Option.iterations` / `ls_iterations` are static (Python ints in the model's treedef),
   so they change the compiled program: 1 iteration skips the solver's while loop altogether. 0
-  keeps the env's own value (brax's XMLs: 4 / 50 for hopper and walker2d).
+  keeps the env's own value (brax's XMLs: 4 / 50 for hopper, walker2d and halfcheetah).
   """
   opt = brax_env.sys.opt
   opt = opt.replace(
