@@ -227,6 +227,53 @@ def test_search_beats_policy_mean_and_concentrates():
   assert np.mean(out.action_index == best_child) > 0.9
 
 
+def test_regularized_policy_solves_its_objective():
+  """tree.regularized_policy is the maximiser of q.y - lambda_N KL(p || y) on the simplex: no
+  point of the simplex scores higher, and it follows Q more as the visits grow (lambda_N falls)."""
+  key_q, key_p, key_y = jax.random.split(jax.random.PRNGKey(3), 3)
+  q = jax.random.uniform(key_q, (6, 8))
+  priors = jax.nn.softmax(jax.random.normal(key_p, (6, 8)))
+  visits = jnp.full((6, 8), 2)
+  pi = tree_lib.regularized_policy(q, priors, visits, c_puct=3.0)
+  np.testing.assert_allclose(jnp.sum(pi, -1), 1.0, rtol=1e-6)
+  lam = 3.0 * np.sqrt(16.0) / (8 + 16)
+
+  def objective(y):
+    return jnp.sum(q * y, -1) - lam * jnp.sum(priors * (jnp.log(priors) - jnp.log(y)), -1)
+
+  others = jax.random.dirichlet(key_y, jnp.ones(8), (512, 6))  # [512, 6, 8]
+  others = jnp.concatenate([others, (0.9 * pi + 0.1 * others)], axis=0)  # and points near pi
+  assert jnp.all(objective(pi) >= jnp.max(jax.vmap(objective)(others), axis=0) - 1e-6)
+  # Stationarity: pi_k (alpha - q_k) = lambda_N p_k for one alpha per row.
+  alpha = q + lam * priors / pi
+  np.testing.assert_allclose(alpha, alpha[:, :1] * jnp.ones((1, 8)), rtol=1e-4)
+  many = tree_lib.regularized_policy(q, priors, jnp.full((6, 8), 1000), c_puct=3.0)
+  best = jnp.argmax(q, -1)
+  rows = jnp.arange(6)
+  assert jnp.all(many[rows, best] > pi[rows, best])
+
+
+def test_regularized_mean_target_is_the_mean_of_pi_bar():
+  """mean_target="regularized": the same search, sigma_TS from the visits, and mu_TS the mean of
+  the children under pi_bar of their min-max Q (the units PUCT compared) and root priors. On the
+  bandit roots it is smoother than the visits (never 0 on a child) but ranks children alike."""
+  base = dataclasses.replace(
+    REFERENCE_CONFIGS["all-nodes-uniform"], num_simulations=16, q_transform="minmax"
+  )
+  roots = make_roots(5, time=ENV.episode_length - 1)
+  visits_out = run(base, roots)
+  reg_out = run(dataclasses.replace(base, mean_target="regularized"), roots)
+  np.testing.assert_array_equal(visits_out.visits, reg_out.visits)  # the same search
+  np.testing.assert_array_equal(visits_out.std, reg_out.std)
+  q = np.asarray(reg_out.children_q)
+  lo, hi = q.min(-1, keepdims=True), q.max(-1, keepdims=True)  # the root's edges span the tree's
+  pi = tree_lib.regularized_policy((q - lo) / (hi - lo), reg_out.priors, reg_out.visits, 1.0)
+  expected = np.sum(np.asarray(pi)[..., None] * np.asarray(reg_out.children_actions), axis=1)
+  np.testing.assert_allclose(reg_out.mean, expected, rtol=1e-5, atol=1e-6)
+  assert np.all(np.asarray(pi) > 0)
+  assert np.mean(np.argmax(pi, -1) == np.argmax(reg_out.visits, -1)) > 0.9
+
+
 # ------------------------------------------------------------------------------------------------
 # 3-4. Batch independence; traced once.
 

@@ -83,6 +83,26 @@ def test_seeds_vmap_in_one_program():
   np.testing.assert_allclose(metrics["ppo/policy_loss"][0], m0["ppo/policy_loss"], rtol=1e-5)
 
 
+def test_every_seed_is_evaluated_on_the_same_episodes():
+  """Common random numbers: the deterministic evaluation of every vmapped seed (and of both
+  branches of a pair) starts from the same episodes, chosen by eval_seed alone, so two equal
+  policies score equally and a P(TPO > PPO) over seeds compares policies, not start states."""
+  from tpo_jax import train as train_cli
+
+  def per_seed(eval_seed, train_seed):
+    c = _point_config(num_seeds=2, eval_seed=eval_seed, seed=train_seed, num_eval_envs=8)
+    env = envs.load("point", c.episode_length)
+    init_fn, _ = train_step.make_train_step(c, env, ("ppo",))
+    one = jax.jit(init_fn)(jax.random.PRNGKey(0))
+    twins = jax.tree.map(lambda x: jnp.stack([x, x]), one)  # two seeds with equal policies
+    return np.asarray(train_cli._make_evaluator(c, env)(twins)["eval/return"])
+
+  a = per_seed(10_000, 0)
+  assert a.shape == (2,) and a[0] == a[1]
+  np.testing.assert_array_equal(per_seed(10_000, 1000), a)  # the training seed plays no part
+  assert per_seed(7, 0)[0] != a[0]  # other episodes
+
+
 def test_phases_validated():
   c = _point_config()
   with pytest.raises(ValueError, match="phases"):

@@ -103,6 +103,12 @@ class Config:
     2, "deterministic evaluations, evenly spaced, the last at the end (0: none)", at_least(0)
   )
   num_eval_envs: int = setting(16, "episodes per evaluation", positive())
+  eval_seed: int = setting(
+    10_000,
+    "PRNG seed of the evaluation episodes: every seed and branch of every run is evaluated on"
+    " the same episodes",
+    at_least(0),
+  )
   checkpoint_every: int = setting(
     50, "iterations between checkpoints (the switch and the end always save)", positive()
   )

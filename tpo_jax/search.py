@@ -385,7 +385,12 @@ def search(
   visits = tree.children_visits[:, Tree.ROOT_INDEX]
   weights = visits / jnp.maximum(jnp.sum(visits, axis=-1, keepdims=True), 1)
   clip = 1.0 if config.clip_targets else None
-  mean, std = tree_lib.root_statistics(tree, config.sigma_target, clip)
+  mean_weights = None
+  if config.mean_target == "regularized":  # in the units PUCT compared (the Q transform's)
+    q_puct = jax.vmap(lambda t, q: v.q_transform(t, v.edges)(q))(tree, q)
+    priors = tree.children_priors[:, Tree.ROOT_INDEX]
+    mean_weights = tree_lib.regularized_policy(q_puct, priors, visits, config.c_puct)
+  mean, std = tree_lib.root_statistics(tree, config.sigma_target, clip, mean_weights)
   if config.sigma_target == "policy":  # sigma_TS := the std of the policy that searched
     std = policy_fn(root.obs)[1]
   actions = tree.children_actions[:, Tree.ROOT_INDEX]  # [B, K, A]

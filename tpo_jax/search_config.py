@@ -19,6 +19,7 @@ STORAGES = ("edges", "nodes")
 TEMPERATURE_MODES = ("threshold", "softmax", "greedy")
 Q_TRANSFORMS = ("none", "minmax")  # tree.Q_TRANSFORM_FNS implements each
 SIGMA_TARGETS = ("visits", "smoothed", "unbiased", "policy")  # tree.root_statistics
+MEAN_TARGETS = ("visits", "regularized")  # search.search: Eq. (3)'s weights, or tree.regularized_policy
 
 
 # The paper's literal reading (raw Q in PUCT, sigma_TS from the visits), for
@@ -82,6 +83,12 @@ class SearchConfig:
     "policy",
     "definition of sigma_TS (tree.root_statistics, docs/fidelity.md)",
     one_of(SIGMA_TARGETS),
+  )
+  mean_target: str = setting(
+    "visits",
+    "weights of mu_TS over the root's children: visits (Eq. 3) or regularized (the policy the"
+    " visits approximate, Grill et al. 2020; docs/fidelity.md)",
+    one_of(MEAN_TARGETS),
   )
   clip_targets: bool = setting(False, "mu_TS of the played actions, clipped to [-1, 1]")
 

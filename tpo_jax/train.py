@@ -518,8 +518,10 @@ def _make_evaluator(config: config_lib.Config, env):
   fn = jax.jit(jax.vmap(one) if seeds > 1 else one)
 
   def evaluate(state):
-    key = jax.random.PRNGKey(config.seed + 10_000)
-    key = jax.random.split(key, seeds) if seeds > 1 else key
+    # Common random numbers: one key for every vmapped seed, both branches of a pair and every
+    # run, so two policies are compared on the same start states (docs/fidelity.md).
+    key = jax.random.PRNGKey(config.eval_seed)
+    key = jnp.broadcast_to(key, (seeds, *key.shape)) if seeds > 1 else key
     return fn(state.params, state.obs_stats, key)
 
   return evaluate

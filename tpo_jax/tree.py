@@ -401,12 +401,55 @@ def set_edges(tree: Tree, node, action, reward, discount, value, done, apply) ->
   )
 
 
+def regularized_policy(
+  q: jax.Array, priors: jax.Array, visits: jax.Array, c_puct: float, iterations: int = 32
+) -> jax.Array:
+  """The policy that PUCT's visit counts approximate (Grill et al. 2020, "Monte-Carlo tree search
+  as regularized policy optimization"), over a node's K children:
+
+    pi_bar = argmax_y  q . y - lambda_N KL(priors || y),   lambda_N = c_puct sqrt(N) / (K + N)
+
+  whose solution is pi_bar_k = lambda_N priors_k / (alpha - q_k), with alpha the one value in
+  [max_k(q_k + lambda_N priors_k), max_k q_k + lambda_N] that makes pi_bar sum to 1 (found by
+  `iterations` bisection steps; the sum falls as alpha grows). Unlike the visits it is not
+  quantised to S / K counts per child, and it reads every child's Q, visited or not.
+
+  q, priors [..., K] (q in the units PUCT compares, e.g. min-max normalised); visits [..., K].
+  Returns [..., K], summing to 1.
+  """
+  n = jnp.sum(visits.astype(jnp.float32), axis=-1, keepdims=True)
+  k = q.shape[-1]
+  lam = c_puct * jnp.sqrt(n) / (k + n)
+  lam = jnp.maximum(lam, 1e-6)  # N = 0: the prior itself (alpha -> inf)
+  lo = jnp.max(q + lam * priors, axis=-1, keepdims=True)
+  hi = jnp.max(q, axis=-1, keepdims=True) + lam
+
+  def policy(alpha):
+    return lam * priors / jnp.maximum(alpha - q, 1e-12)
+
+  def bisect(_, bounds):
+    lo, hi = bounds
+    mid = 0.5 * (lo + hi)
+    above = jnp.sum(policy(mid), axis=-1, keepdims=True) > 1.0  # sum > 1: alpha too small
+    return jnp.where(above, mid, lo), jnp.where(above, hi, mid)
+
+  lo, hi = jax.lax.fori_loop(0, iterations, bisect, (lo, hi))
+  pi = policy(0.5 * (lo + hi))
+  return pi / jnp.sum(pi, axis=-1, keepdims=True)
+
+
 def root_statistics(
-  tree: Tree, sigma_target: str = "visits", clip: float | None = None
+  tree: Tree,
+  sigma_target: str = "visits",
+  clip: float | None = None,
+  mean_weights: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
   """Eq. (3) and the spread target, over the root's children ([..., A] each).
 
     mu_TS = sum_k w_k a_k,  w_k = N_k / N,  N = sum_k N_k
+
+  `mean_weights` [..., K] replaces w_k in mu_TS (e.g. `regularized_policy`); the spreads below
+  keep the visits.
 
   With `clip`, a_k is the action the env played, clip(a_k, -clip, clip): a mean of samples
   beyond the box's edge (all equally good there) would otherwise pull the policy's mean out of
@@ -428,12 +471,13 @@ def root_statistics(
   actions = tree.children_actions[..., Tree.ROOT_INDEX, :, :]
   if clip is not None:
     actions = jnp.clip(actions, -clip, clip)
-  mean = jnp.sum(weights[..., None] * actions, axis=-2)
+  w_mean = weights if mean_weights is None else mean_weights
+  mean = jnp.sum(w_mean[..., None] * actions, axis=-2)
   if sigma_target == "smoothed":
     weights = (visits + 1.0) / jnp.sum(visits + 1.0, axis=-1, keepdims=True)
     spread_mean = jnp.sum(weights[..., None] * actions, axis=-2)
-  else:
-    spread_mean = mean
+  else:  # the visits' own mean (mu_TS itself unless `mean_weights` is given)
+    spread_mean = jnp.sum(weights[..., None] * actions, axis=-2)
   var = jnp.sum(weights[..., None] * jnp.square(actions - spread_mean[..., None, :]), axis=-2)
   if sigma_target == "unbiased":
     n_eff = jnp.maximum(1.0 / jnp.maximum(jnp.sum(jnp.square(weights), axis=-1), 1e-12), 2.0)
