@@ -19,7 +19,7 @@ STORAGES = ("edges", "nodes")
 TEMPERATURE_MODES = ("threshold", "softmax", "greedy")
 Q_TRANSFORMS = ("none", "minmax")  # tree.Q_TRANSFORM_FNS implements each
 SIGMA_TARGETS = ("visits", "smoothed", "unbiased", "policy")  # tree.root_statistics
-MEAN_TARGETS = ("visits", "regularized")  # search.search: Eq. (3)'s weights, or tree.regularized_policy
+MEAN_TARGETS = ("visits", "regularized")  # Eq. (3)'s weights, or tree.regularized_policy
 
 
 # The paper's literal reading (raw Q in PUCT, sigma_TS from the visits), for
