@@ -274,6 +274,21 @@ def test_regularized_mean_target_is_the_mean_of_pi_bar():
   assert np.mean(np.argmax(pi, -1) == np.argmax(reg_out.visits, -1)) > 0.9
 
 
+def test_mean_child_is_the_policy_mean_at_every_node():
+  config = dataclasses.replace(REFERENCE_CONFIGS["all-edges-density-noise"], mean_child=True)
+  roots = make_roots(5)
+  out = run(config, roots)
+  np.testing.assert_allclose(out.children_actions[:, 0], THETA["gain"] * roots.obs, rtol=1e-6)
+  # Below the root too: every expanded node's child 0 is the policy mean at its own state (the
+  # parent's stored child state, state_storage="edges"); the other K - 1 are samples.
+  t = jax.device_get(out.tree)
+  b, j = np.nonzero(t.parents >= 0)
+  assert len(b) > 0
+  obs = t.states.obs[b, t.parents[b, j], t.action_from_parent[b, j]]
+  np.testing.assert_allclose(t.children_actions[b, j, 0], THETA["gain"] * obs, rtol=1e-5)
+  assert np.all(t.children_actions[b, j, 1:] != t.children_actions[b, j, :1])
+
+
 # ------------------------------------------------------------------------------------------------
 # 3-4. Batch independence; traced once.
 

@@ -375,6 +375,8 @@ def search(
   action_size = jax.eval_shape(policy_fn, root.obs)[0].shape[-1]
   shape = (config.num_nodes, root.obs.shape[0], config.num_actions, action_size)
   gaussian = jax.random.normal(key_actions, shape)  # [N, B, K, A]
+  if config.mean_child:  # a_0 = mean + std * 0: the policy's own choice is always a candidate
+    gaussian = gaussian.at[:, :, 0, :].set(0.0)
   v = variant(config)
   fns = Fns(functools.partial(_sample, policy_fn, v.priors), value_fn, step_fn, config.discount)
   tree, noise = _init_tree(fns, root, gaussian, key_noise, config, v)

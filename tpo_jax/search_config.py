@@ -90,6 +90,9 @@ class SearchConfig:
     " visits approximate, Grill et al. 2020; docs/fidelity.md)",
     one_of(MEAN_TARGETS),
   )
+  mean_child: bool = setting(
+    False, "child 0 of every node is the policy's mean action (the other K - 1 sampled)"
+  )
   clip_targets: bool = setting(False, "mu_TS of the played actions, clipped to [-1, 1]")
 
   def __post_init__(self):
