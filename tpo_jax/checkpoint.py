@@ -92,6 +92,11 @@ def _clean_temporaries(directory: str) -> None:
   manager = ocp.CheckpointManager(directory, options=options)
   manager.wait_until_finished()  # the clean-up runs in the background until waited on
   manager.close()
+  # ...and may not be done when close() returns on a loaded machine (seen once in a full test
+  # run): remove what is left by orbax's naming of a temporary step, so the outcome is certain.
+  for name in os.listdir(directory):
+    if ".orbax-checkpoint-tmp" in name:
+      shutil.rmtree(os.path.join(directory, name), ignore_errors=True)
 
 
 def _fill_empty(x):
