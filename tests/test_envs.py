@@ -1,4 +1,5 @@
-"""Env registry, the tiny env's known optimum, and MJX smoke tests of every registered task."""
+"""Env registry, the tiny env's known optimum, the small MJX tasks' Gym semantics, and MJX smoke
+tests of every registered task."""
 
 import jax
 import jax.numpy as jnp
@@ -43,7 +44,7 @@ def test_actions_are_clipped_and_scaled():
   np.testing.assert_allclose(env.scale_action(jnp.array([5.0, -0.5])), [1.0, -0.5])
 
 
-@pytest.mark.parametrize("name", envs.MJX_ENVS)
+@pytest.mark.parametrize("name", sorted(envs.PAPER_SIZES))
 def test_every_mjx_env_has_the_papers_action_space(name):
   """Loading builds the MJX model and traces reset (no compile): a few seconds per task."""
   env = envs.load(name)
@@ -51,6 +52,68 @@ def test_every_mjx_env_has_the_papers_action_space(name):
   assert env.action_size == low
   np.testing.assert_allclose(env.ctrl_high, high, rtol=1e-6)
   assert env.observation_size > 0
+
+
+def test_the_paper_tasks_and_the_small_mjx_tasks_are_all_registered():
+  assert set(envs.PAPER_SIZES) < set(envs.MJX_ENVS)
+  assert set(envs.MJX_ENVS) - set(envs.PAPER_SIZES) == {"inverted_double_pendulum", "reacher"}
+
+
+@pytest.mark.parametrize(
+  "name, sizes, xml_solver",
+  [("inverted_double_pendulum", (8, 1, 1000), (100, 50)), ("reacher", (11, 2, 50), (100, 50))],
+)
+def test_small_mjx_tasks_sizes_time_limits_and_solver(name, sizes, xml_solver):
+  """Gym's time limits (IDP 1000, Reacher 50) from the registry and from the config; ctrl ±1;
+  the config's cheaper solver 2 / 5 (ENV_DIFFS) reaches the model, the XML's is one flag away.
+  No compile: loading traces reset only."""
+  from tpo_jax import config as config_lib
+
+  env = envs.load(name)
+  assert (env.observation_size, env.action_size, env.episode_length) == sizes
+  np.testing.assert_allclose(env.ctrl_low, -1.0)
+  np.testing.assert_allclose(env.ctrl_high, 1.0)
+  assert envs.solver_of(env) == xml_solver  # the XMLs leave MuJoCo's defaults
+  c = config_lib.make(name)
+  assert c.episode_length == sizes[2]
+  assert (c.solver_iterations, c.solver_ls_iterations) == (2, 5)
+  assert envs.solver_of(envs.for_config(c)) == (2, 5)
+  xml = config_lib.make(name, overrides={"solver_iterations": 0, "solver_ls_iterations": 0})
+  assert envs.solver_of(envs.for_config(xml)) == xml_solver
+
+
+@pytest.mark.mjx
+def test_inverted_double_pendulum_falls_and_terminates():
+  """Gym's IDP: about 9.3 per upright step (10 alive bonus - (y_tip - 2)^2 with y_tip <= 1.2);
+  pushing the cart one way topples the poles, and the tip below 1 is a termination (not a time
+  limit) whose step loses the alive bonus."""
+  env = envs.load("inverted_double_pendulum", None, (2, 5))
+  step = jax.jit(env.step)
+  s = step(jax.jit(env.reset)(jax.random.PRNGKey(0)), jnp.zeros(1))
+  assert 9.2 < float(s.reward) <= 9.36 and float(s.done) == 0.0
+  for _ in range(60):
+    s = step(s, jnp.ones(1))
+    if float(s.done):
+      break
+  assert (float(s.terminated), float(s.truncated)) == (1.0, 0.0) and int(s.time) < 60
+  assert float(s.reward) < 0.0 and np.all(np.isfinite(s.obs))
+
+
+@pytest.mark.mjx
+def test_reacher_reward_is_the_tips_distance_and_control_cost():
+  """Gym's Reacher: r = -|tip - target| - |a|^2 (obs[-3:] is tip - target), no termination, and
+  the 50-step time limit truncates."""
+  env = envs.load("reacher", None, (2, 5))
+  step = jax.jit(env.step)
+  s = jax.jit(env.reset)(jax.random.PRNGKey(0))
+  a = jnp.array([0.5, -0.25])
+  for _ in range(49):
+    s = step(s, a)
+    expected = -float(jnp.linalg.norm(s.obs[-3:])) - 0.3125
+    np.testing.assert_allclose(float(s.reward), expected, rtol=1e-5, atol=1e-6)
+    assert float(s.done) == 0.0
+  s = step(s, a)
+  assert (float(s.terminated), float(s.truncated), int(s.time)) == (0.0, 1.0, 50)
 
 
 # Stepping compiles MJX (15-30 s per task on CPU): the default run steps the headline task and

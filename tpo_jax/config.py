@@ -212,6 +212,12 @@ ENV_DIFFS: dict[str, dict[str, dict[str, Any]]] = {
   # PPO learns as well on it (docs/fidelity.md, "MJX solver": 3 seeds, 1M steps, judged on the
   # XML's physics). --solver_iterations 4 --solver_ls_iterations 50 gives the XML's back.
   "hopper": {"*": {"solver_iterations": 1, "solver_ls_iterations": 4}},
+  # Small MJX tasks of the proving ground (docs/fidelity.md, "New proving-ground tasks"). Their
+  # XMLs leave MuJoCo's default solver caps (100 / 50); 2 / 5 played the same 128 x 1000 random
+  # steps bit for bit (uniform, bang-bang and slow actions, with auto-reset; reacher also without)
+  # for 1.6x (IDP) and 2.1x (reacher) less CPU time per step. Reacher: Gym's 50-step episodes.
+  "inverted_double_pendulum": {"*": {"solver_iterations": 2, "solver_ls_iterations": 5}},
+  "reacher": {"*": {"episode_length": 50, "solver_iterations": 2, "solver_ls_iterations": 5}},
   "point": {
     "*": {"episode_length": 50},
     "paper": {"total_steps": 2048 * 40, "num_envs": 64, "unroll_length": 32},

@@ -1,4 +1,5 @@
-"""Environment registry: the paper's six MJX locomotion tasks and a tiny pure-JAX task for tests.
+"""Environment registry: the paper's six MJX locomotion tasks, two small MJX tasks and the gymnax
+tasks of the CPU proving ground, and a tiny pure-JAX task for tests.
 
 Every env exposes the same small, pure interface, for one (unbatched) environment:
 
@@ -294,9 +295,16 @@ _MJX_TASKS: dict[str, Callable[[], Any]] = {
   "halfcheetah": _brax("halfcheetah"),
   "hopper": _brax("hopper"),
   "humanoid": _brax("humanoid"),
+  # Not in the paper: small MJX tasks for the CPU proving ground (docs/fidelity.md, "New
+  # proving-ground tasks"). Gym's InvertedDoublePendulum (obs 8: Gym's 3 constraint forces
+  # left out; terminates when the tip falls below 1) and Reacher (obs 11; no termination).
+  "inverted_double_pendulum": _brax("inverted_double_pendulum"),
+  "reacher": _brax("reacher"),
   "swimmer": _make_mjx_swimmer,
   "walker2d": _brax("walker2d"),
 }
+# Time limits other than 1000 steps (Gym's): Reacher-v2's 50.
+_MJX_EPISODE_LENGTHS: dict[str, int] = {"reacher": 50}
 _TINY_TASKS: dict[str, Callable[..., Env]] = {"point": PointEnv}
 # name -> gymnax id of the proving-ground tasks.
 _GYMNAX_TASKS: dict[str, str] = {
@@ -332,7 +340,8 @@ def _load_cached(name: str, episode_length: int | None, solver: tuple[int, int] 
     return _TINY_TASKS[name](**kwargs)
   if name in _GYMNAX_TASKS:
     return GymnaxEnv(name, _GYMNAX_TASKS[name], episode_length)
-  return BraxEnv(name, _MJX_TASKS[name](), episode_length or 1000, solver)
+  episode_length = episode_length or _MJX_EPISODE_LENGTHS.get(name, 1000)
+  return BraxEnv(name, _MJX_TASKS[name](), episode_length, solver)
 
 
 def load(
