@@ -89,6 +89,10 @@ MS_PER_BATCHED_STEP = {
   "hopper": 14.0,
   "swimmer": 60.0,
   "walker2d": 60.0,
+  # Guesses, not measured on a GPU: tiny models (3-4 dofs) at solver 2 / 5 (ENV_DIFFS), between
+  # hopper's 1 / 4 and 4 / 10. On the 2-core CPU: 1.6 / 1.9 ms at 128 envs (docs/fidelity.md).
+  "inverted_double_pendulum": 2.0,
+  "reacher": 2.0,
   "point": 0.1,
   "pendulum": 0.1,
   "mountaincar": 0.1,
