@@ -214,8 +214,10 @@ ENV_DIFFS: dict[str, dict[str, dict[str, Any]]] = {
   "hopper": {"*": {"solver_iterations": 1, "solver_ls_iterations": 4}},
   # Small MJX tasks of the proving ground (docs/fidelity.md, "New proving-ground tasks"). Their
   # XMLs leave MuJoCo's default solver caps (100 / 50); 2 / 5 played the same 128 x 1000 random
-  # steps bit for bit (uniform, bang-bang and slow actions, with auto-reset; reacher also without)
-  # for 1.6x (IDP) and 2.1x (reacher) less CPU time per step. Reacher: Gym's 50-step episodes.
+  # steps bit for bit (uniform, bang-bang and slow actions, with auto-reset; reacher also without),
+  # and the trained PPO policies' evaluations to every digit, for 1.6x (IDP) and 2.1x (reacher)
+  # less CPU time per step. Reacher: Gym's 50-step episodes. Budget: the suite's 205k steps
+  # leave PPO below the good return on both, still learning (2 min per 5-seed PPO run).
   "inverted_double_pendulum": {"*": {"solver_iterations": 2, "solver_ls_iterations": 5}},
   "reacher": {"*": {"episode_length": 50, "solver_iterations": 2, "solver_ls_iterations": 5}},
   "point": {
