@@ -1,7 +1,5 @@
 """The jitted train step on the tiny env: it learns, is traced once, and is deterministic."""
 
-import os
-
 import chex
 import jax
 import jax.numpy as jnp
@@ -228,66 +226,3 @@ def test_replay_keeps_raw_observations_normalised_with_current_statistics():
     data.obs[0, 0], normalizer.normalize(state.obs_stats, first_obs), rtol=1e-6
   )
   assert float(jnp.min(data.weight)) == 1.0  # both slots hold a rollout
-
-
-def _policy_std_and_eval(c, env, state, obs):
-  from tpo_jax import normalizer, rollout
-
-  nets = train_step.make_networks(c, env)
-  std = nets.policy(state.params, normalizer.normalize(state.obs_stats, obs))[1]
-  act = lambda k, o, s: (nets.policy(state.params, o)[0], {})
-  ret = rollout.evaluate(env, act, state.obs_stats, jax.random.PRNGKey(99), 64)["eval/return"]
-  return float(jnp.mean(std)), float(ret)
-
-
-TPO_GUARD_ITERATIONS = 8
-
-
-def tpo_from_saved_pendulum_checkpoint(**overrides):
-  """(std, eval return) of the policy at the saved PPO checkpoint and after a few TPO iterations."""
-  import make_pendulum_checkpoint as fixture
-
-  from tpo_jax import checkpoint
-  from tpo_jax import train as train_cli
-
-  c = config_lib.make("pendulum", overrides={**fixture.OVERRIDES, **overrides})
-  env = envs.load("pendulum", c.episode_length)
-  init_fn, step_fn = train_step.make_train_step(c, env, ("tpo",))
-  target = jax.jit(init_fn)(jax.random.PRNGKey(1))
-  state, _ = checkpoint.restore(
-    os.path.join(fixture.HERE, "checkpoints"), target, train_cli._expected_meta(c, env)
-  )
-  probe = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(5), 256)).obs
-  before = _policy_std_and_eval(c, env, state, probe)
-  step_fn = jax.jit(step_fn)
-  for _ in range(TPO_GUARD_ITERATIONS):
-    state, _ = step_fn(state, jnp.asarray(True))
-  return before, _policy_std_and_eval(c, env, state, probe)
-
-
-@pytest.fixture(scope="module")
-def pendulum_guard():
-  return tpo_from_saved_pendulum_checkpoint()
-
-
-def test_tpo_from_a_saved_pendulum_checkpoint_keeps_its_std(pendulum_guard):
-  """Regression guard for the sigma collapse: a few TPO iterations from a saved PPO checkpoint
-  must keep the policy's std above half its value at the switch. Measured: 0.56 -> 0.58 with the
-  defaults; the paper-literal targets collapse it (next test)."""
-  (std_before, _), (std_after, _) = pendulum_guard
-  assert std_after > 0.5 * std_before, (std_before, std_after)
-
-
-def test_tpo_from_a_saved_pendulum_checkpoint_keeps_its_deterministic_return(pendulum_guard):
-  """...and the policy mean must not end below the PPO policy it started from. Measured: -192.6
-  -> -170.5 (8 more PPO iterations from the same checkpoint: -177.4)."""
-  (_, ret_before), (_, ret_after) = pendulum_guard
-  assert ret_after >= ret_before, (ret_before, ret_after)
-
-
-def test_the_guard_catches_the_paper_literal_collapse():
-  """The guard can fail: with sigma_TS the visits' spread, raw Q and no reward normalisation
-  (`experiments/configs/paper_literal.json`) the std falls 0.56 -> 0.17 and the deterministic
-  return to -204.7 in the same 8 iterations."""
-  (std_before, _), (std_after, _) = tpo_from_saved_pendulum_checkpoint(**PAPER_LITERAL)
-  assert std_after < 0.5 * std_before, (std_before, std_after)

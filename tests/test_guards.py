@@ -1,0 +1,94 @@
+"""Regression guards: a few TPO iterations from a saved PPO checkpoint (tests/data/<task>_ppo,
+tests/make_guard_checkpoint.py) must keep the policy's std and must not lower the deterministic
+policy's return. One CPU-sized task of each kind: pendulum (gymnax) and reacher (MJX)."""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from tpo_jax import config as config_lib
+from tpo_jax import envs, search_config, train_step
+
+# The paper-literal targets: sigma_TS the visits' spread, raw Q, no reward normalisation.
+PAPER_LITERAL = {**search_config.PAPER_LITERAL, "normalize_rewards": False}
+
+
+def _policy_std_and_eval(c, env, state, obs):
+  from tpo_jax import normalizer, rollout
+
+  nets = train_step.make_networks(c, env)
+  std = nets.policy(state.params, normalizer.normalize(state.obs_stats, obs))[1]
+  act = lambda k, o, s: (nets.policy(state.params, o)[0], {})
+  ret = rollout.evaluate(env, act, state.obs_stats, jax.random.PRNGKey(99), 64)["eval/return"]
+  return float(jnp.mean(std)), float(ret)
+
+
+TPO_GUARD_ITERATIONS = 8
+
+
+def tpo_from_saved_checkpoint(task="pendulum", iterations=TPO_GUARD_ITERATIONS, **overrides):
+  """(std, eval return) of the policy at the task's saved PPO checkpoint (tests/data/<task>_ppo)
+  and after a few TPO iterations."""
+  import make_guard_checkpoint as fixture
+
+  from tpo_jax import checkpoint
+  from tpo_jax import train as train_cli
+
+  c = config_lib.make(task, overrides={**fixture.OVERRIDES, **overrides})
+  env = envs.for_config(c)
+  init_fn, step_fn = train_step.make_train_step(c, env, ("tpo",))
+  target = jax.jit(init_fn)(jax.random.PRNGKey(1))
+  state, _ = checkpoint.restore(
+    os.path.join(fixture.path(task), "checkpoints"), target, train_cli._expected_meta(c, env)
+  )
+  probe = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(5), 256)).obs
+  before = _policy_std_and_eval(c, env, state, probe)
+  step_fn = jax.jit(step_fn)
+  for _ in range(iterations):
+    state, _ = step_fn(state, jnp.asarray(True))
+  return before, _policy_std_and_eval(c, env, state, probe)
+
+
+@pytest.fixture(scope="module")
+def pendulum_guard():
+  return tpo_from_saved_checkpoint("pendulum")
+
+
+def test_tpo_from_a_saved_pendulum_checkpoint_keeps_its_std(pendulum_guard):
+  """Regression guard for the sigma collapse: a few TPO iterations from a saved PPO checkpoint
+  must keep the policy's std above half its value at the switch. Measured: 0.56 -> 0.58 with the
+  defaults; the paper-literal targets collapse it (next test)."""
+  (std_before, _), (std_after, _) = pendulum_guard
+  assert std_after > 0.5 * std_before, (std_before, std_after)
+
+
+def test_tpo_from_a_saved_pendulum_checkpoint_keeps_its_deterministic_return(pendulum_guard):
+  """...and the policy mean must not end below the PPO policy it started from. Measured: -192.6
+  -> -170.5 (8 more PPO iterations from the same checkpoint: -177.4)."""
+  (_, ret_before), (_, ret_after) = pendulum_guard
+  assert ret_after >= ret_before, (ret_before, ret_after)
+
+
+def test_the_guard_catches_the_paper_literal_collapse():
+  """The guard can fail: with sigma_TS the visits' spread, raw Q and no reward normalisation
+  (`experiments/configs/paper_literal.json`) the std falls 0.56 -> 0.17 and the deterministic
+  return to -204.7 in the same 8 iterations."""
+  (std_before, _), (std_after, _) = tpo_from_saved_checkpoint("pendulum", **PAPER_LITERAL)
+  assert std_after < 0.5 * std_before, (std_before, std_after)
+
+
+@pytest.fixture(scope="module")
+def reacher_guard():
+  return tpo_from_saved_checkpoint("reacher")
+
+
+def test_tpo_from_a_saved_reacher_checkpoint_keeps_std_and_deterministic_return(reacher_guard):
+  """The same guard on an MJX task: brax's reacher at solver 2 / 5, its checkpoint seed 0 of the
+  suite's run at the switch (50 PPO iterations, deterministic return about -7.3). Measured on
+  CPU (2026-12-16): 8 default TPO iterations -7.26 -> -6.96, std 0.19 -> 0.20; 8 more PPO
+  iterations from the same checkpoint -7.16."""
+  (std_before, ret_before), (std_after, ret_after) = reacher_guard
+  assert std_after > 0.5 * std_before, (std_before, std_after)
+  assert ret_after >= ret_before, (ret_before, ret_after)
