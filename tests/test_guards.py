@@ -2,6 +2,7 @@
 tests/make_guard_checkpoint.py) must keep the policy's std and must not lower the deterministic
 policy's return. One CPU-sized task of each kind: pendulum (gymnax) and reacher (MJX)."""
 
+import json
 import os
 
 import jax
@@ -9,10 +10,14 @@ import jax.numpy as jnp
 import pytest
 
 from tpo_jax import config as config_lib
-from tpo_jax import envs, search_config, train_step
+from tpo_jax import envs, train_step
 
 # The paper-literal targets: sigma_TS the visits' spread, raw Q, no reward normalisation.
-PAPER_LITERAL = {**search_config.PAPER_LITERAL, "normalize_rewards": False}
+PAPER_LITERAL = json.load(
+  open(
+    os.path.join(os.path.dirname(__file__), "..", "experiments", "configs", "paper_literal.json")
+  )
+)
 
 
 def _policy_std_and_eval(c, env, state, obs):

@@ -1,5 +1,8 @@
 """The jitted train step on the tiny env: it learns, is traced once, and is deterministic."""
 
+import json
+import os
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -184,7 +187,11 @@ def _tpo_gain_on_point(**overrides):
 
 # The paper-literal reading (experiments/configs/paper_literal.json): visit-weighted sigma_TS,
 # raw Q, no reward normalisation.
-PAPER_LITERAL = {"sigma_target": "visits", "q_transform": "none", "normalize_rewards": False}
+PAPER_LITERAL = json.load(
+  open(
+    os.path.join(os.path.dirname(__file__), "..", "experiments", "configs", "paper_literal.json")
+  )
+)
 
 
 def test_tpo_improves_on_the_ppo_checkpoint_it_starts_from():
