@@ -274,6 +274,24 @@ def test_regularized_mean_target_is_the_mean_of_pi_bar():
   assert np.mean(np.argmax(pi, -1) == np.argmax(reg_out.visits, -1)) > 0.9
 
 
+@pytest.mark.parametrize("step", [0.02, 0.5])
+def test_bounded_sigma_target_is_the_unbiased_spread_within_a_step_of_the_policy_std(step):
+  """sigma_target="bounded": the same search and mu_TS as "unbiased", and sigma_TS that spread
+  clipped to [1 - step, 1 + step] x the acting policy's std, per dimension: both bounds and the
+  inside are reached."""
+  base = dataclasses.replace(REFERENCE_CONFIGS["all-edges-density-noise"], sigma_target="unbiased")
+  roots = make_roots(5)
+  free = run(base, roots)
+  bounded = run(dataclasses.replace(base, sigma_target="bounded", sigma_step=step), roots)
+  np.testing.assert_array_equal(free.visits, bounded.visits)
+  np.testing.assert_array_equal(free.mean, bounded.mean)
+  policy_std = np.asarray(np_policy(np.asarray(roots.obs))[1])
+  lo, hi = (1 - step) * policy_std, (1 + step) * policy_std
+  np.testing.assert_allclose(bounded.std, np.clip(free.std, lo, hi), rtol=1e-6)
+  below, above = free.std < lo, free.std > hi
+  assert below.any() and (above.any() if step == 0.02 else (~below & ~above).any())
+
+
 def test_mean_child_is_the_policy_mean_at_every_node():
   config = dataclasses.replace(REFERENCE_CONFIGS["all-edges-density-noise"], mean_child=True)
   roots = make_roots(5)

@@ -395,6 +395,10 @@ def search(
   mean, std = tree_lib.root_statistics(tree, config.sigma_target, clip, mean_weights)
   if config.sigma_target == "policy":  # sigma_TS := the std of the policy that searched
     std = policy_fn(root.obs)[1]
+  elif config.sigma_target == "bounded":  # the visits' spread, a bounded step from that std
+    policy_std = policy_fn(root.obs)[1]
+    step = config.sigma_step
+    std = jnp.clip(std, (1.0 - step) * policy_std, (1.0 + step) * policy_std)
   actions = tree.children_actions[:, Tree.ROOT_INDEX]  # [B, K, A]
   output = SearchOutput(
     action=_gather(actions, index),

@@ -18,7 +18,7 @@ EXPANDS = ("all", "lazy")
 STORAGES = ("edges", "nodes")
 TEMPERATURE_MODES = ("threshold", "softmax", "greedy")
 Q_TRANSFORMS = ("none", "minmax")  # tree.Q_TRANSFORM_FNS implements each
-SIGMA_TARGETS = ("visits", "smoothed", "unbiased", "policy")  # tree.root_statistics
+SIGMA_TARGETS = ("visits", "smoothed", "unbiased", "policy", "bounded")  # tree.root_statistics
 MEAN_TARGETS = ("visits", "regularized")  # Eq. (3)'s weights, or tree.regularized_policy
 
 
@@ -83,6 +83,12 @@ class SearchConfig:
     "policy",
     "definition of sigma_TS (tree.root_statistics, docs/fidelity.md)",
     one_of(SIGMA_TARGETS),
+  )
+  sigma_step: float = setting(
+    0.02,
+    "sigma_target=bounded: sigma_TS is the visits' unbiased spread, kept within a factor"
+    " 1 +- sigma_step of the policy's std (at most this change per iteration)",
+    within(0, 1),
   )
   mean_target: str = setting(
     "visits",

@@ -465,6 +465,8 @@ def root_statistics(
                 n = 1 / sum_k w_k^2 (Kish), times n / (n - 1), with n >= 2.
     "policy"    not computed here (NaN): the caller puts the acting policy's std, so Eq. (8) moves
                 the mean alone and sigma stays where the PPO phase left it.
+    "bounded"   "unbiased" here; the caller keeps it within 1 +- sigma_step of the acting
+                policy's std (search.search), so sigma moves by at most that per iteration.
   """
   visits = tree.children_visits[..., Tree.ROOT_INDEX, :].astype(jnp.float32)
   weights = visits / jnp.maximum(jnp.sum(visits, axis=-1, keepdims=True), 1.0)
@@ -479,7 +481,7 @@ def root_statistics(
   else:  # the visits' own mean (mu_TS itself unless `mean_weights` is given)
     spread_mean = jnp.sum(weights[..., None] * actions, axis=-2)
   var = jnp.sum(weights[..., None] * jnp.square(actions - spread_mean[..., None, :]), axis=-2)
-  if sigma_target == "unbiased":
+  if sigma_target in ("unbiased", "bounded"):
     n_eff = jnp.maximum(1.0 / jnp.maximum(jnp.sum(jnp.square(weights), axis=-1), 1e-12), 2.0)
     var = var * (n_eff / (n_eff - 1.0))[..., None]
   elif sigma_target == "policy":
