@@ -292,6 +292,44 @@ def test_bounded_sigma_target_is_the_unbiased_spread_within_a_step_of_the_policy
   assert below.any() and (above.any() if step == 0.02 else (~below & ~above).any())
 
 
+def _keep_where(mask, new, old):
+  return np.where(mask.reshape(mask.shape + (1,) * (new.ndim - mask.ndim)), new, old)
+
+
+def test_lookahead_values_follow_the_policy_mean_then_the_critic():
+  """lookahead=2: every stepped child's bootstrap value is r_1 + gamma r_2 + gamma^2 v(s_2) along
+  the policy's mean from that child, recomputed here step by step with the env; lookahead=0 is
+  v(s') itself. Roots near the time limit check that a rollout truncated after one step
+  bootstraps from where it stopped."""
+  config = dataclasses.replace(REFERENCE_CONFIGS["all-edges-density-noise"], lookahead=2)
+  roots = make_roots(3, time=np.arange(BATCH) % 3 + ENV.episode_length - 3)
+  out = run(config, roots)
+  t = jax.device_get(out.tree)
+  gamma = config.discount
+  children = jax.tree.map(lambda x: x[:, 0], t.states)  # the root's K stepped children
+  state, total, weight = children, 0.0, 1.0
+  alive = np.asarray(children.done) == 0
+  boot = np.ones_like(alive)
+  for _ in range(2):
+    new = jax.vmap(jax.vmap(ENV.step))(state, policy_fn(THETA, state.obs)[0])
+    total = total + np.where(alive, weight * np.asarray(new.reward), 0.0)
+    weight = np.where(alive, weight * gamma, weight)
+    stopped = alive & (np.asarray(new.done) > 0)
+    boot = np.where(stopped, np.asarray(new.terminated) == 0, boot)
+    state = jax.tree.map(functools.partial(_keep_where, alive), new, state)
+    alive = alive & ~stopped
+  expected = total + np.where(boot, weight * np.asarray(value_fn(THETA, state.obs)), 0.0)
+  expected = np.where(np.asarray(children.terminated) > 0, 0.0, expected)
+  np.testing.assert_allclose(t.children_values[:, 0], expected, rtol=1e-5, atol=1e-6)
+  # children truncated at once (v(s')), rollouts truncated after one step, full two-step ones
+  np.testing.assert_allclose(np.unique(weight), [gamma**2, gamma, 1.0], rtol=1e-6)
+  assert boot.all()  # nothing terminates near the origin: every value bootstraps
+  plain = run(dataclasses.replace(config, lookahead=0), roots)
+  np.testing.assert_allclose(
+    plain.tree.children_values[:, 0], value_fn(THETA, children.obs), rtol=1e-6, atol=1e-7
+  )
+
+
 def test_mean_child_is_the_policy_mean_at_every_node():
   config = dataclasses.replace(REFERENCE_CONFIGS["all-edges-density-noise"], mean_child=True)
   roots = make_roots(5)
@@ -429,17 +467,25 @@ def test_config_validation(kwargs):
 
 
 @pytest.mark.parametrize(
-  "expand, storage, steps, calls",
+  "expand, storage, lookahead, steps, calls",
   [
-    ("all", "edges", 3 * 4 * 9, 1 + 8),
-    ("all", "nodes", 3 * 4 * 9 + 3 * 8, 1 + 2 * 8),
-    ("lazy", "nodes", 3 * 8, 8),
-    ("lazy", "edges", 3 * 8, 8),
+    ("all", "edges", 0, 3 * 4 * 9, 1 + 8),
+    ("all", "nodes", 0, 3 * 4 * 9 + 3 * 8, 1 + 2 * 8),
+    ("lazy", "nodes", 0, 3 * 8, 8),
+    ("lazy", "edges", 0, 3 * 8, 8),
+    ("all", "edges", 2, 3 * 4 * 9 * 3, 3 + 3 * 8),
+    ("lazy", "edges", 2, 3 * 8 * 3, 3 * 8),
   ],
 )
-def test_env_step_account_matches_the_search(expand, storage, steps, calls, monkeypatch):
+def test_env_step_account_matches_the_search(expand, storage, lookahead, steps, calls, monkeypatch):
   """SearchConfig.env_steps/env_calls (sweep's estimate, bench_search) count what search() steps."""
-  config = SearchConfig(num_simulations=8, num_actions=4, expand=expand, state_storage=storage)
+  config = SearchConfig(
+    num_simulations=8,
+    num_actions=4,
+    expand=expand,
+    state_storage=storage,
+    lookahead=lookahead,
+  )
   env = envs.load("point")
   counter = {"states": 0, "calls": 0}
 
@@ -462,7 +508,7 @@ def test_env_step_account_matches_the_search(expand, storage, steps, calls, monk
     jax.random.PRNGKey(1),
   )
   rounds = config.num_rounds
-  root_calls = 0 if config.lazy else 1
+  root_calls = 0 if config.lazy else 1 + lookahead
   round_calls = counter["calls"] - root_calls
   round_states = counter["states"] - 3 * 4 * root_calls
   assert root_calls + rounds * round_calls == calls == config.env_calls

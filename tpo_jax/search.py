@@ -115,6 +115,7 @@ class Fns(NamedTuple):
   value: ValueFn
   step: StepFn
   discount: float
+  leaf_value: Callable  # (states [B, ...], finite [B, ...]) -> the bootstrap value [B, ...]
 
 
 class Variant(NamedTuple):
@@ -143,7 +144,54 @@ def _worst_finite(rewards: jax.Array, mask) -> jax.Array:
   return jnp.where(jnp.isfinite(worst), worst, 0.0)
 
 
-def _sanitize(children: EnvState, value_fn: ValueFn, worst: jax.Array, discount: float):
+def _where(mask: jax.Array, new, old):
+  """Leafwise where(mask, new, old), mask [L...] broadcast over each leaf's trailing axes."""
+  expand = lambda x: jnp.reshape(mask, mask.shape + (1,) * (x.ndim - mask.ndim))
+  return jax.tree.map(lambda n, o: jnp.where(expand(n), n, o), new, old)
+
+
+def critic_value(value_fn: ValueFn, states: EnvState, finite: jax.Array) -> jax.Array:
+  """lookahead=0: a stepped child's bootstrap is v(s') (non-finite observations read as 0)."""
+  return value_fn(jnp.where(finite[..., None], states.obs, 0.0))
+
+
+def lookahead_value(
+  policy_fn: PolicyFn,
+  fns_step: StepFn,
+  value_fn: ValueFn,
+  discount: float,
+  steps: int,
+  states: EnvState,
+  finite: jax.Array,
+) -> jax.Array:
+  """lookahead=n: sum_{i<n} gamma^i r_{i+1} + gamma^n v(s_n) from each stepped child s, following
+  the policy's mean for n steps (one batched env call each; states [B, ...] leaves).
+
+  A rollout that ends (termination, time limit or non-finite physics) stops there: a terminated
+  or non-finite one adds no bootstrap, a truncated one bootstraps from where it stopped, as GAE
+  does. Non-finite children start from zeroed states; their value is masked by the caller.
+  """
+  lead = states.obs.shape[:-1]  # [B, ...]
+  flat = lambda x: x.reshape((lead[0], -1) + x.shape[len(lead) :])
+  state = jax.tree.map(flat, _where(finite, states, jax.tree.map(jnp.zeros_like, states)))
+  alive = flat(finite) & (flat(states.done) == 0)
+  boot = jnp.ones_like(alive)
+  total = jnp.zeros(alive.shape)
+  weight = jnp.ones(alive.shape)
+  for _ in range(steps):  # unrolled: n is small, and each step is one counted env call
+    new = _step(fns_step, state, policy_fn(state.obs)[0])
+    ok = jnp.isfinite(new.reward) & jnp.all(jnp.isfinite(new.obs), axis=-1)
+    total = total + jnp.where(alive, weight * jnp.where(ok, new.reward, 0.0), 0.0)
+    weight = jnp.where(alive, weight * discount, weight)
+    stopped = alive & ((new.done > 0) | ~ok)
+    boot = jnp.where(stopped, ok & (new.terminated == 0), boot)
+    state = _where(alive & ok, new, state)  # [B, M, ...]
+    alive = alive & ~stopped
+  value = total + jnp.where(boot, weight * value_fn(state.obs), 0.0)
+  return value.reshape(lead)
+
+
+def _sanitize(children: EnvState, fns: Fns, worst: jax.Array):
   """(reward, discount, value, done) of stepped children, safe against broken physics.
 
   A child whose reward or observation is not finite (exploding physics) counts as terminated, with
@@ -153,8 +201,8 @@ def _sanitize(children: EnvState, value_fn: ValueFn, worst: jax.Array, discount:
   finite = jnp.isfinite(children.reward) & jnp.all(jnp.isfinite(children.obs), axis=-1)
   reward = jnp.where(finite, children.reward, worst)
   terminated = (children.terminated > 0) | ~finite
-  value = jnp.where(terminated, 0.0, value_fn(jnp.where(finite[..., None], children.obs, 0.0)))
-  discount = jnp.where(terminated, 0.0, discount)
+  value = jnp.where(terminated, 0.0, fns.leaf_value(children, finite))
+  discount = jnp.where(terminated, 0.0, fns.discount)
   return reward, discount, value, terminated | (children.truncated > 0)
 
 
@@ -170,7 +218,7 @@ def _expand_all(fns: Fns, states: EnvState, noise):
   flat = _step(fns.step, repeated, actions.reshape(b, m * k, -1))
   children = jax.tree.map(lambda x: x.reshape((b, m, k) + x.shape[2:]), flat)
   worst = _worst_finite(children.reward, True)[..., None]  # over the K siblings
-  reward, discount, value, done = _sanitize(children, fns.value, worst, fns.discount)
+  reward, discount, value, done = _sanitize(children, fns, worst)
   return Expansion(actions, priors, reward, discount, value, done), children
 
 
@@ -219,7 +267,7 @@ def _leaf_lazy(fns: Fns, tree: Tree, node, action, valid, noise):
   child = _step(fns.step, _gather(tree.states, node), leaf_action)
   stepped = _gather(tree.children_visits, node) > 0  # [B, P, K] siblings stepped before
   worst = _worst_finite(_gather(tree.children_rewards, node), stepped)
-  reward, discount, value, done = _sanitize(child, fns.value, worst, fns.discount)
+  reward, discount, value, done = _sanitize(child, fns, worst)
   first_visit = valid & (_gather(tree.children_visits, node, action) == 0)
   tree = tree_lib.set_edges(tree, node, action, reward, discount, value, done, first_visit)
   leaf_value = jnp.where(first_visit, value, known_value)
@@ -378,7 +426,14 @@ def search(
   if config.mean_child:  # a_0 = mean + std * 0: the policy's own choice is always a candidate
     gaussian = gaussian.at[:, :, 0, :].set(0.0)
   v = variant(config)
-  fns = Fns(functools.partial(_sample, policy_fn, v.priors), value_fn, step_fn, config.discount)
+  if config.lookahead:
+    leaf_value = functools.partial(
+      lookahead_value, policy_fn, step_fn, value_fn, config.discount, config.lookahead
+    )
+  else:
+    leaf_value = functools.partial(critic_value, value_fn)
+  sample = functools.partial(_sample, policy_fn, v.priors)
+  fns = Fns(sample, value_fn, step_fn, config.discount, leaf_value)
   tree, noise = _init_tree(fns, root, gaussian, key_noise, config, v)
   simulate = functools.partial(_simulate, fns, gaussian, config, v)
   tree = jax.lax.fori_loop(0, config.num_rounds, simulate, tree)

@@ -99,6 +99,12 @@ class SearchConfig:
   mean_child: bool = setting(
     False, "child 0 of every node is the policy's mean action (the other K - 1 sampled)"
   )
+  lookahead: int = setting(
+    0,
+    "steps of the policy's mean rolled from every stepped child before the critic bootstraps"
+    " it (0: v(s'), the paper); one more env call per step",
+    at_least(0),
+  )
   clip_targets: bool = setting(False, "mu_TS of the played actions, clipped to [-1, 1]")
 
   def __post_init__(self):
@@ -138,11 +144,12 @@ class SearchConfig:
 
     expand="all": B*K for the root plus B*P*K per round, B*K*(S+1) in all; state_storage="nodes"
     adds the B*P leaves re-derived per round (B*S). expand="lazy": B*P per round, B*S.
+    lookahead=n steps every stepped child n more times.
     """
-    s, k = self.num_simulations, self.num_actions
+    s, k, n = self.num_simulations, self.num_actions, self.lookahead
     if self.lazy:
-      return batch_size * s
-    steps = batch_size * k * (s + 1)
+      return batch_size * s * (1 + n)
+    steps = batch_size * k * (s + 1) * (1 + n)
     if not self.stores_children:
       steps += batch_size * s
     return steps
@@ -152,8 +159,9 @@ class SearchConfig:
     """Sequential batched env calls one decision makes (the real step not counted).
 
     expand="all": the root's, then one per round (two with state_storage="nodes");
-    expand="lazy": one per round.
+    expand="lazy": one per round. lookahead=n adds n calls wherever children are stepped.
     """
+    n = self.lookahead
     if self.lazy:
-      return self.num_rounds
-    return 1 + self.num_rounds * (1 if self.stores_children else 2)
+      return self.num_rounds * (1 + n)
+    return (1 + n) + self.num_rounds * ((1 if self.stores_children else 2) + n)
