@@ -66,6 +66,7 @@ def load(task: str, path: str | None, overrides: dict):
     if os.path.basename(path.rstrip("/")).isdigit():  # checkpoints/<step>
       run = os.path.dirname(run)
     saved = config_lib.load_file(os.path.join(run, "config.json"))
+    saved = {k: v for k, v in saved.items() if k in config_lib.FIELDS}  # not "mode"
     c = config_lib.with_overrides(config_lib.from_dict(saved), overrides)
   if c.num_seeds != 1:
     raise SystemExit(f"{path}: holds {c.num_seeds} vmapped seeds; this probe reads one")
