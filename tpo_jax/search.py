@@ -10,9 +10,11 @@ Every round of P simulations (P = 1 is the paper) calls the env exactly once on 
 unconditionally: B x P x K states with expand="all", B x P with expand="lazy" (state_storage=
 "nodes" adds one B x P call that re-derives the leaves' states). Leaves that must not be expanded
 (terminal, truncated, dropped) are stepped too and their results are masked, since under vmap a
-`cond` would run both branches anyway. The root's expansion is one more B x K call. Selection and
-backup are vmapped per tree (`tree.py`); the env and the networks see the whole batch. See
-docs/search.md for every choice the paper leaves open.
+`cond` would run both branches anyway. The root's expansion is one more B x K call. With
+`lookahead=n` every call that steps new children is followed by n calls on the same states (n
+steps of the policy's mean before the critic bootstraps them). Selection and backup are vmapped
+per tree (`tree.py`); the env and the networks see the whole batch. See docs/search.md for every
+choice the paper leaves open.
 
 Letters: B envs, S simulations, P parallel simulations, N = S + 1 nodes, K children per node,
 A action dims, O observation size.
