@@ -14,7 +14,9 @@ candidates below all follow the same M noise sequences). It then asks what a dec
                   of mu_TS and of the played action: the targets a regression onto many noisy
                   targets converges to; gain/greedy_expected for the mean of the highest-Q child;
                   gain/mu_ts_expected_x2, _x4 for mu + 2 or 4 (mean mu_TS - mu), to see whether
-                  the direction is right and the step short. step/* is each target's distance
+                  the direction is right and the step short; gain/slope_step for mu + 0.25 sigma
+                  along the mean unit slope of a least-squares fit of the search's Q over the
+                  children (Q as a local gradient). step/* is each target's distance
                   from the policy mean in its stds.
   q/rank_corr     Spearman correlation over the K children of the search's Q and Q^pi, mean over
                   roots (1 = the search ranks the children as the true values do).
@@ -203,8 +205,18 @@ def score(
   mu_bar = outs.mean.mean(0)
   greedy = jnp.argmax(outs.children_q, axis=-1)  # [n, R] the child of highest Q in each search
   greedy_bar = jnp.take_along_axis(outs.children_actions, greedy[..., None, None], 2)[:, :, 0]
+  # The search's Q as a local slope: least squares Q_k ~ c + g . (a_k - mu) / sigma over the K
+  # root children of each search, then a step of 0.25 sigma along the mean unit slope.
+  z = (outs.children_actions - mean[None, :, None]) / std[None, :, None]  # [n, R, K, A]
+  design = jnp.concatenate([jnp.ones(z.shape[:-1] + (1,)), z], -1)
+  q_c = outs.children_q - outs.children_q.mean(-1, keepdims=True)
+  normal = jnp.einsum("nrki,nrkj->nrij", design, design) + 1e-3 * jnp.eye(design.shape[-1])
+  coef = jnp.linalg.solve(normal, jnp.einsum("nrki,nrk->nri", design, q_c)[..., None])[..., 0]
+  slope = coef[..., 1:]
+  unit = slope / (jnp.linalg.norm(slope, axis=-1, keepdims=True) + 1e-12)
   extra = {
     "policy_mean": mean,
+    "slope_step": mean + 0.25 * std * unit.mean(0),
     "mu_ts": out.mean,
     "mu_ts_expected": mu_bar,
     "played_expected": outs.action.mean(0),
@@ -253,6 +265,7 @@ def score(
     "step/mu_ts_expected": step(outs.mean.mean(0)),
     "step/played_expected": step(outs.action.mean(0)),
     "step/greedy_expected": step(greedy_bar.mean(0)),
+    "step/slope_step": step(mean + 0.25 * std * unit.mean(0)),
     "q/rank_corr": float(jnp.nanmean(rank)),
     **lookahead,
     "q/rank_corr_visits": float(jnp.mean(jax.vmap(_corr)(_ranks(out.visits * 1.0), q_children))),
