@@ -239,7 +239,6 @@ def score(
   played = jnp.take_along_axis(q_children, out.action_index[:, None], 1)[:, 0]
   q_search = out.children_q / scale  # raw units
   centred = lambda x: x - x.mean(-1, keepdims=True)
-  visited = out.visits > 0
   rank = jax.vmap(_corr)(_ranks(q_search), _ranks(q_children))
   lookahead = {}
   for n in lookahead_steps:
@@ -251,7 +250,6 @@ def score(
     lookahead[f"q/rank_corr_lookahead{n}"] = float(
       jnp.mean(jax.vmap(_corr)(_ranks(q_n), _ranks(q_children)))
     )
-  rank_visited = jnp.where(jnp.sum(visited, -1) > 2, rank, jnp.nan)
   gain = lambda q: float(jnp.mean(q - base))
   step = lambda target: float(jnp.mean(jnp.abs(target - mean) / std))
   return {
@@ -276,7 +274,7 @@ def score(
     "search/chosen_visits": float(
       jnp.mean(jnp.take_along_axis(out.visits, out.action_index[:, None], 1))
     ),
-    "roots_with_3_visited": int(jnp.sum(jnp.isfinite(rank_visited))),
+    "roots_with_3_visited": int(jnp.sum(jnp.sum(out.visits > 0, -1) > 2)),
   }
 
 
@@ -343,7 +341,7 @@ def main(argv=None):
     row = {
       "task": args.task,
       "config": text,
-      "search": {k: v for k, v in dataclasses.asdict(c.search).items()},
+      "search": dataclasses.asdict(c.search),
       "roots": args.roots,
       "rollouts": args.rollouts,
       "follow": args.follow,
