@@ -81,7 +81,7 @@ def _programs(config: config_lib.Config, env: envs.Env):
     )[2]
 
   ppo_rollout = lambda state: rollout(state, ts.sampling_actor(nets, state.params))
-  tpo_rollout = lambda state: rollout(state, ts.search_actor(config, search_fn, state))
+  tpo_rollout = lambda state: rollout(state, ts.search_actor(config, nets, search_fn, state))
 
   def physics(state, calls: int, width: int):
     """`calls` batched env steps of B x width states copied from the envs, random actions."""

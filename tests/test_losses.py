@@ -127,10 +127,45 @@ def test_tpo_loss_ignores_empty_replay_slots():
     value=jnp.zeros(2),
     target=jnp.zeros(2),
     weight=jnp.array([1.0, 0.0]),
+    action=jnp.zeros((2, 1)),
+    log_prob=jnp.zeros(2),
+    advantage=jnp.zeros(2),
+    ppo_weight=jnp.zeros(2),
   )
   loss, m = losses.tpo_loss(None, nets, batch, 0.2, 0.5, 1.0, False)
   assert float(m["tpo/policy_loss"]) == pytest.approx(1.0)
   assert float(loss) == pytest.approx(1.0)
+  assert "tpo/ppo_surrogate" not in m
+
+
+def test_tpo_loss_ppo_term_by_hand():
+  # Standard normal policy, played child 0: log π = -0.5 log 2π. Sample 0 (current rollout):
+  # old log π = log π - log 2 -> τ = 2, A = +1 -> surrogate -1.2 (as in PPO's hand test).
+  # Sample 1 is a replayed slot (ppo_weight 0) with a huge advantage: it must not count.
+  # Eq. (8) part: μ_TS = 1 on sample 0 only (sample 1 matches): 1 / 2 over both valid samples.
+  logp = -0.5 * np.log(2 * np.pi)
+  nets = _FixedPolicy(jnp.zeros((2, 1)), jnp.ones((2, 1)), jnp.zeros((2,)))
+  batch = losses.TPOBatch(
+    obs=jnp.zeros((2, 1)),
+    mu=jnp.array([[1.0], [0.0]]),
+    sigma=jnp.ones((2, 1)),
+    value=jnp.zeros(2),
+    target=jnp.zeros(2),
+    weight=jnp.ones(2),
+    action=jnp.zeros((2, 1)),
+    log_prob=jnp.array([logp - np.log(2.0), logp]),
+    advantage=jnp.array([1.0, 1e6]),
+    ppo_weight=jnp.array([1.0, 0.0]),
+  )
+  loss, m = losses.tpo_loss(
+    None, nets, batch, 0.2, 0.5, 1.0, False, ppo_coef=0.5, normalize_advantages=False
+  )
+  assert float(m["tpo/policy_loss"]) == pytest.approx(0.5)
+  assert float(m["tpo/ppo_surrogate"]) == pytest.approx(-1.2, abs=1e-6)
+  assert float(loss) == pytest.approx(0.5 + 0.5 * -1.2, abs=1e-6)
+  # Normalised over the weighted samples only: one sample's advantage normalises to 0.
+  _, m = losses.tpo_loss(None, nets, batch, 0.2, 0.5, 1.0, False, ppo_coef=0.5)
+  assert float(m["tpo/ppo_surrogate"]) == pytest.approx(0.0, abs=1e-6)
 
 
 def test_network_shapes_and_init_std():

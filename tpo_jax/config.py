@@ -92,6 +92,12 @@ class Config:
   replay_iterations: int = setting(
     0, "M, past TPO iterations replayed beside the current one", at_least(0)
   )
+  tpo_ppo_coef: float = setting(
+    0.0,
+    "weight of PPO's clipped surrogate on the search's played actions in the TPO phase"
+    " (0: Eq. 9 alone, the paper's)",
+    at_least(0),
+  )
   # Tree search (Table 2; docs/search.md), discount and sigma_TS included.
   search: SearchConfig = SearchConfig()
   # Devices (tpo_jax/parallel.py).

@@ -128,6 +128,10 @@ class TPOBatch:
   value: jax.Array  # [M] v_old(s)
   target: jax.Array  # [M] value targets (GAE on the search's trajectories)
   weight: jax.Array  # [M] 1 for real samples, 0 for empty replay slots
+  action: jax.Array  # [M, A] the played child (unclipped), for the optional PPO term
+  log_prob: jax.Array  # [M] log π_old(played child | s) under the policy that searched
+  advantage: jax.Array  # [M] GAE on the search's trajectories
+  ppo_weight: jax.Array  # [M] 1 for samples of the current rollout (the PPO term's), else 0
 
 
 def tpo_policy_loss(
@@ -161,8 +165,17 @@ def tpo_loss(
   sigma_coef: float,
   log_sigma: bool,
   min_sigma: float = 1e-3,
+  ppo_coef: float = 0.0,
+  normalize_advantages: bool = True,
 ) -> tuple[jax.Array, dict]:
-  """Eq. (9): L^PF + c3 L^VF, weighted over the valid samples of the replay buffer."""
+  """Eq. (9): L^PF + c3 L^VF, weighted over the valid samples of the replay buffer.
+
+  With `ppo_coef` > 0 (off in the paper) PPO's clipped surrogate on the played children is added,
+  L^PF + ppo_coef L^CLIP + c3 L^VF: the policy keeps learning from the real returns (GAE) of the
+  search's play, not only from the critic's ranking inside the tree. The played child was drawn
+  from π_old and then picked by the search, so τ = π/π_old treats the pick as a sample; the
+  clip bounds the step as in phase 1 (docs/fidelity.md).
+  """
   m = batch.obs.shape[0]
   chex.assert_shape([batch.mu, batch.sigma], (m, None))
   chex.assert_shape([batch.value, batch.target, batch.weight], (m,))
@@ -176,7 +189,22 @@ def tpo_loss(
   per_value = clipped_value_error(values, batch.value, batch.target, clip_eps)
   value_loss = jnp.sum(weight * per_value) / denom
   loss = policy_loss + value_coef * value_loss
+  metrics = {}
+  if ppo_coef > 0:
+    ratio = jnp.exp(networks_lib.gaussian_log_prob(mean, std, batch.action) - batch.log_prob)
+    adv, w = batch.advantage, batch.ppo_weight
+    n = jnp.maximum(jnp.sum(w), 1.0)
+    if normalize_advantages:
+      adv_mean = jnp.sum(w * adv) / n
+      adv_std = jnp.sqrt(jnp.sum(w * jnp.square(adv - adv_mean)) / n)
+      adv = (adv - adv_mean) / (adv_std + 1e-8)
+    clipped_ratio = jnp.clip(ratio, 1 - clip_eps, 1 + clip_eps)
+    per_surrogate = jnp.maximum(-ratio * adv, -clipped_ratio * adv)
+    surrogate = jnp.sum(w * per_surrogate) / n
+    loss = loss + ppo_coef * surrogate
+    metrics["tpo/ppo_surrogate"] = surrogate
   metrics = {
+    **metrics,
     "tpo/policy_loss": policy_loss,
     "tpo/value_loss": value_loss,
     "tpo/mean_error": jnp.sum(weight * jnp.mean(jnp.abs(batch.mu - mean), -1)) / denom,

@@ -258,6 +258,8 @@ def tpo_loss_fn(config, networks):
     value_coef=config.value_coef,
     sigma_coef=config.sigma_coef,
     log_sigma=config.log_sigma_loss,
+    ppo_coef=config.tpo_ppo_coef,
+    normalize_advantages=config.normalize_advantages,
   )
   return lambda params, batch: loss(params, batch=batch)
 
@@ -280,7 +282,7 @@ def sampling_actor(networks, params) -> rollout_lib.ActFn:
   return act
 
 
-def search_actor(config, search_fn, state: TrainState) -> rollout_lib.ActFn:
+def search_actor(config, networks, search_fn, state: TrainState) -> rollout_lib.ActFn:
   """Phase 2's actor: the tree search from each env's state, at the running reward scale; the
   extras carry Eq. (8)'s targets mu_TS and sigma_TS."""
   params, obs_stats = state.params, state.obs_stats
@@ -289,7 +291,9 @@ def search_actor(config, search_fn, state: TrainState) -> rollout_lib.ActFn:
   def act(key_act, obs, env_state):
     out = search_fn(params, obs_stats, env_state, key_act, scale)
     chosen = jnp.take_along_axis(out.visits, out.action_index[:, None], axis=1)[:, 0]
+    mean, std = networks.policy(params, obs)
     return out.action, {
+      "log_prob": networks_lib.gaussian_log_prob(mean, std, out.action),
       "mu": out.mean,
       "sigma": out.std,
       "root_value": out.root_value,
@@ -344,19 +348,43 @@ def ppo_iteration(config, env, networks, optimizer, state: TrainState):
   )
 
 
-def tpo_data(config, networks, params, obs_stats, reward_stats, replay: Replay) -> losses.TPOBatch:
+def tpo_data(
+  config,
+  networks,
+  params,
+  obs_stats,
+  reward_stats,
+  replay: Replay,
+  tr: rollout_lib.Transition | None = None,
+) -> losses.TPOBatch:
   """The TPO phase's training set ([R, T, B] leaves): every stored rollout, normalised with the
-  current statistics, value targets from GAE with the current value network (Eq. 5-6)."""
+  current statistics, value targets from GAE with the current value network (Eq. 5-6).
+
+  `tr` is the rollout just pushed (slot cursor - 1): the optional PPO term (`tpo_ppo_coef`)
+  sees only it, the one whose played children the current policy drew, so a past slot's
+  action and log-probability are zeros with `ppo_weight` 0 (and the replay, hence every saved
+  checkpoint, keeps its layout). Without `tr` the PPO term has no samples."""
   obs = normalizer.normalize(obs_stats, replay.obs)
   values = networks.value(params, obs)
   next_values = networks.value(params, normalizer.normalize(obs_stats, replay.next_obs))
   rewards = _scaled_rewards(config, reward_stats, replay.reward)
-  _, targets = jax.vmap(
+  advantages, targets = jax.vmap(
     lambda r, v, nv, t, d: losses.gae(r, v, nv, t, d, config.discount, config.gae_lambda)
   )(rewards, values, next_values, replay.terminated, replay.done)
   weight = jnp.broadcast_to(replay.valid[:, None, None], replay.reward.shape)
+  slot = (replay.cursor - 1) % replay.valid.shape[0]
+  current = lambda x: jnp.zeros(replay.reward.shape + x.shape[2:], x.dtype).at[slot].set(x)
   return losses.TPOBatch(
-    obs=obs, mu=replay.mu, sigma=replay.sigma, value=values, target=targets, weight=weight
+    obs=obs,
+    mu=replay.mu,
+    sigma=replay.sigma,
+    value=values,
+    target=targets,
+    weight=weight,
+    action=jnp.zeros_like(replay.mu) if tr is None else current(tr.action),
+    log_prob=jnp.zeros_like(replay.reward) if tr is None else current(tr.extras["log_prob"]),
+    advantage=advantages,
+    ppo_weight=jnp.zeros_like(replay.reward) if tr is None else current(jnp.ones_like(tr.reward)),
   )
 
 
@@ -366,7 +394,7 @@ def tpo_iteration(config, env, networks, optimizer, search_fn, state: TrainState
   params, obs_stats = state.params, state.obs_stats
   env_state, episodes, tr, metrics = rollout_lib.rollout(
     env,
-    search_actor(config, search_fn, state),
+    search_actor(config, networks, search_fn, state),
     functools.partial(networks.value, params),
     obs_stats,
     state.env_state,
@@ -376,7 +404,7 @@ def tpo_iteration(config, env, networks, optimizer, search_fn, state: TrainState
   )
   replay = state.replay.push(tr)
   reward_stats = _update_reward_stats(config, state, tr)
-  data = tpo_data(config, networks, params, obs_stats, reward_stats, replay)
+  data = tpo_data(config, networks, params, obs_stats, reward_stats, replay, tr)
   params, opt_state, sgd_metrics = sgd(
     config,
     tpo_loss_fn(config, networks),
