@@ -233,3 +233,42 @@ def test_replay_keeps_raw_observations_normalised_with_current_statistics():
     data.obs[0, 0], normalizer.normalize(state.obs_stats, first_obs), rtol=1e-6
   )
   assert float(jnp.min(data.weight)) == 1.0  # both slots hold a rollout
+
+
+def test_tpo_ppo_term_sees_the_current_rollout_with_the_searching_policy():
+  """tpo_ppo_coef > 0: the PPO term's samples are the slot just pushed, their log-probability is
+  the searching policy's of the played child, and the step reports the surrogate."""
+  from tpo_jax import networks as networks_lib
+  from tpo_jax import rollout as rollout_lib
+  from tpo_jax import search as search_lib
+
+  c = _tpo_config(total_steps=16 * 16 * 4, replay_iterations=1, tpo_ppo_coef=1.0)
+  env = envs.load("point", c.episode_length)
+  nets = train_step.make_networks(c, env)
+  init_fn, step_fn = train_step.make_train_step(c, env, ("tpo",))
+  state, metrics = jax.jit(step_fn)(jax.jit(init_fn)(jax.random.PRNGKey(0)), jnp.asarray(True))
+  assert np.isfinite(float(metrics["tpo/ppo_surrogate"]))
+
+  # The second iteration by hand: its rollout goes to slot 1, slot 0 is replayed.
+  search_fn = search_lib.make_search_fn(env, nets, c.search)
+  _, _, tr, _ = rollout_lib.rollout(
+    env,
+    train_step.search_actor(c, nets, search_fn, state),
+    lambda obs: nets.value(state.params, obs),
+    state.obs_stats,
+    state.env_state,
+    state.episodes,
+    jax.random.PRNGKey(1),
+    c.unroll_length,
+  )
+  replay = state.replay.push(tr)
+  data = train_step.tpo_data(c, nets, state.params, state.obs_stats, state.reward_stats, replay, tr)
+  np.testing.assert_array_equal(data.ppo_weight[1], 1.0)
+  np.testing.assert_array_equal(data.ppo_weight[0], 0.0)
+  np.testing.assert_array_equal(data.action[1], tr.action)
+  mean, std = nets.policy(state.params, tr.obs)
+  np.testing.assert_allclose(
+    data.log_prob[1], networks_lib.gaussian_log_prob(mean, std, tr.action), rtol=1e-5
+  )
+  without = train_step.tpo_data(c, nets, state.params, state.obs_stats, state.reward_stats, replay)
+  np.testing.assert_array_equal(without.ppo_weight, 0.0)
