@@ -539,3 +539,25 @@ def test_config_defaults_are_table_2_and_train():
     "threshold",
   )
   assert hash(c) == hash(SearchConfig()) and c.num_nodes == 33
+
+
+def test_lookahead_handles_zero_size_state_leaves():
+  """An MJX state carries zero-size leaves (brax's contact arrays of a task without contacts):
+  lookahead's reshape of the children must keep them, and give the same values."""
+  env = envs.load("point")
+  roots = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 6))
+  states = jax.tree.map(lambda x: x.reshape((2, 3) + x.shape[1:]), roots)  # [B=2, M=3]
+  padded = states.replace(core=(states.core, jnp.zeros((2, 3, 0, 4))))
+
+  def padded_step(state, action):
+    new = env.step(state.replace(core=state.core[0]), action)
+    return new.replace(core=(new.core, state.core[1]))
+
+  a = env.action_size
+  policy = lambda obs: (0.3 * jnp.ones(obs.shape[:-1] + (a,)), jnp.ones(obs.shape[:-1] + (a,)))
+  value = lambda obs: jnp.sum(obs, axis=-1)
+  finite = jnp.ones((2, 3), bool)
+  want = search_lib.lookahead_value(policy, env.step, value, 0.9, 2, states, finite)
+  got = search_lib.lookahead_value(policy, padded_step, value, 0.9, 2, padded, finite)
+  np.testing.assert_allclose(got, want, rtol=1e-6)
+  assert got.shape == (2, 3)

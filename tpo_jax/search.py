@@ -23,6 +23,7 @@ A action dims, O observation size.
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -174,7 +175,8 @@ def lookahead_value(
   does. Non-finite children start from zeroed states; their value is masked by the caller.
   """
   lead = states.obs.shape[:-1]  # [B, ...]
-  flat = lambda x: x.reshape((lead[0], -1) + x.shape[len(lead) :])
+  width = math.prod(lead[1:])  # explicit: an MJX state has zero-size leaves, where -1 fails
+  flat = lambda x: x.reshape((lead[0], width) + x.shape[len(lead) :])
   state = jax.tree.map(flat, _where(finite, states, jax.tree.map(jnp.zeros_like, states)))
   alive = flat(finite) & (flat(states.done) == 0)
   boot = jnp.ones_like(alive)
