@@ -171,9 +171,9 @@ def tpo_loss(
   """Eq. (9): L^PF + c3 L^VF, weighted over the valid samples of the replay buffer.
 
   With `ppo_coef` > 0 (off in the paper) PPO's clipped surrogate on the played children is added,
-  L^PF + ppo_coef L^CLIP + c3 L^VF: the policy keeps learning from the real returns (GAE) of the
-  search's play, not only from the critic's ranking inside the tree. The played child was drawn
-  from π_old and then picked by the search, so τ = π/π_old treats the pick as a sample; the
+  L^PF + ppo_coef L^CLIP + c3 L^VF: the policy's mean keeps learning from the real returns (GAE)
+  of the search's play, not only from the critic's ranking inside the tree. The played child was
+  drawn from π_old and then picked by the search, so τ = π/π_old treats the pick as a sample; the
   clip bounds the step as in phase 1 (docs/fidelity.md).
   """
   m = batch.obs.shape[0]
@@ -191,7 +191,10 @@ def tpo_loss(
   loss = policy_loss + value_coef * value_loss
   metrics = {}
   if ppo_coef > 0:
-    ratio = jnp.exp(networks_lib.gaussian_log_prob(mean, std, batch.action) - batch.log_prob)
+    # σ is left to Eq. (8)'s σ target: through σ this term shrinks it (played children sit
+    # nearer the mean than samples), which collapsed pendulum's policy (docs/fidelity.md).
+    log_prob = networks_lib.gaussian_log_prob(mean, jax.lax.stop_gradient(std), batch.action)
+    ratio = jnp.exp(log_prob - batch.log_prob)
     adv, w = batch.advantage, batch.ppo_weight
     n = jnp.maximum(jnp.sum(w), 1.0)
     if normalize_advantages:
