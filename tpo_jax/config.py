@@ -98,6 +98,11 @@ class Config:
     " (0: Eq. 9 alone, the paper's)",
     at_least(0),
   )
+  tpo_ppo_gae_lambda: float = setting(
+    1.0,
+    "GAE lambda of the TPO phase's PPO term (1: real returns, no critic at the played child)",
+    within(0, 1),
+  )
   # Tree search (Table 2; docs/search.md), discount and sigma_TS included.
   search: SearchConfig = SearchConfig()
   # Devices (tpo_jax/parallel.py).

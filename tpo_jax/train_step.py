@@ -371,6 +371,12 @@ def tpo_data(
   advantages, targets = jax.vmap(
     lambda r, v, nv, t, d: losses.gae(r, v, nv, t, d, config.discount, config.gae_lambda)
   )(rewards, values, next_values, replay.terminated, replay.done)
+  if config.tpo_ppo_coef > 0 and config.tpo_ppo_gae_lambda != config.gae_lambda:
+    # The search picked the played child for the critic's r + γ v(s'); GAE's first term is that
+    # same estimate, so at λ < 1 its errors would be selected for (docs/fidelity.md).
+    advantages, _ = jax.vmap(
+      lambda r, v, nv, t, d: losses.gae(r, v, nv, t, d, config.discount, config.tpo_ppo_gae_lambda)
+    )(rewards, values, next_values, replay.terminated, replay.done)
   weight = jnp.broadcast_to(replay.valid[:, None, None], replay.reward.shape)
   slot = (replay.cursor - 1) % replay.valid.shape[0]
   current = lambda x: jnp.zeros(replay.reward.shape + x.shape[2:], x.dtype).at[slot].set(x)
