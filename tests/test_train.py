@@ -272,3 +272,14 @@ def test_tpo_ppo_term_sees_the_current_rollout_with_the_searching_policy():
   )
   without = train_step.tpo_data(c, nets, state.params, state.obs_stats, state.reward_stats, replay)
   np.testing.assert_array_equal(without.ppo_weight, 0.0)
+  # The term's advantages are GAE at tpo_ppo_gae_lambda (1 by default: the real discounted
+  # return less v(s)); the value targets keep the phase's gae_lambda.
+  from tpo_jax import losses
+  from tpo_jax import normalizer as normalizer_lib
+
+  rewards = train_step._scaled_rewards(c, state.reward_stats, replay.reward[1])
+  nv = nets.value(state.params, normalizer_lib.normalize(state.obs_stats, replay.next_obs[1]))
+  args = (rewards, data.value[1], nv, replay.terminated[1], replay.done[1], c.discount)
+  np.testing.assert_allclose(data.advantage[1], losses.gae(*args, 1.0)[0], rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(data.target[1], losses.gae(*args, c.gae_lambda)[1], rtol=1e-5)
+  assert c.tpo_ppo_gae_lambda == 1.0 and c.gae_lambda != 1.0
