@@ -251,7 +251,7 @@ def test_tpo_ppo_term_sees_the_current_rollout_with_the_searching_policy():
 
   # The second iteration by hand: its rollout goes to slot 1, slot 0 is replayed.
   search_fn = search_lib.make_search_fn(env, nets, c.search)
-  _, _, tr, _ = rollout_lib.rollout(
+  play = lambda state: rollout_lib.rollout(
     env,
     train_step.search_actor(c, nets, search_fn, state),
     lambda obs: nets.value(state.params, obs),
@@ -260,7 +260,8 @@ def test_tpo_ppo_term_sees_the_current_rollout_with_the_searching_policy():
     state.episodes,
     jax.random.PRNGKey(1),
     c.unroll_length,
-  )
+  )[2]
+  tr = jax.jit(play)(state)
   replay = state.replay.push(tr)
   data = train_step.tpo_data(c, nets, state.params, state.obs_stats, state.reward_stats, replay, tr)
   np.testing.assert_array_equal(data.ppo_weight[1], 1.0)
