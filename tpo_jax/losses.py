@@ -1,7 +1,8 @@
 """Losses of both phases (paper §4) and GAE. Pure functions returning `(loss, metrics)`.
 
 Phase 1 (PPO):   L = L^CLIP(θ) + c1 · L^VF(φ)           Eq. (4)-(7), no entropy bonus.
-Phase 2 (TPO):   L = L^PF(θ)   + c3 · L^VF(φ)           Eq. (5), (6), (8), (9).
+Phase 2 (TPO):   L = L^PF(θ)   + c3 · L^VF(φ)           Eq. (5), (6), (8), (9);
+                 optionally + tpo_ppo_coef · L^CLIP on the search's played actions (off).
 
 Letters: T time, B envs, A action dims, M minibatch.
 """
@@ -130,7 +131,7 @@ class TPOBatch:
   weight: jax.Array  # [M] 1 for real samples, 0 for empty replay slots
   action: jax.Array  # [M, A] the played child (unclipped), for the optional PPO term
   log_prob: jax.Array  # [M] log π_old(played child | s) under the policy that searched
-  advantage: jax.Array  # [M] GAE on the search's trajectories
+  advantage: jax.Array  # [M] GAE (at tpo_ppo_gae_lambda) on the search's trajectories
   ppo_weight: jax.Array  # [M] 1 for samples of the current rollout (the PPO term's), else 0
 
 
@@ -191,8 +192,8 @@ def tpo_loss(
   loss = policy_loss + value_coef * value_loss
   metrics = {}
   if ppo_coef > 0:
-    # σ is left to Eq. (8)'s σ target: through σ this term shrinks it (played children sit
-    # nearer the mean than samples), which collapsed pendulum's policy (docs/fidelity.md).
+    # σ is left to Eq. (8)'s σ target: trained through σ too, this term shrank it and
+    # collapsed pendulum's policy (docs/fidelity.md, "child by child", item 5).
     log_prob = networks_lib.gaussian_log_prob(mean, jax.lax.stop_gradient(std), batch.action)
     ratio = jnp.exp(log_prob - batch.log_prob)
     adv, w = batch.advantage, batch.ppo_weight
