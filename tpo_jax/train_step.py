@@ -291,14 +291,16 @@ def search_actor(config, networks, search_fn, state: TrainState) -> rollout_lib.
   def act(key_act, obs, env_state):
     out = search_fn(params, obs_stats, env_state, key_act, scale)
     chosen = jnp.take_along_axis(out.visits, out.action_index[:, None], axis=1)[:, 0]
-    mean, std = networks.policy(params, obs)
-    return out.action, {
-      "log_prob": networks_lib.gaussian_log_prob(mean, std, out.action),
+    extras = {
       "mu": out.mean,
       "sigma": out.std,
       "root_value": out.root_value,
       "chosen_visits": chosen.astype(jnp.float32),
     }
+    if config.tpo_ppo_coef > 0:  # the PPO term's behaviour log-probability
+      mean, std = networks.policy(params, obs)
+      extras["log_prob"] = networks_lib.gaussian_log_prob(mean, std, out.action)
+    return out.action, extras
 
   return act
 
@@ -410,7 +412,8 @@ def tpo_iteration(config, env, networks, optimizer, search_fn, state: TrainState
   )
   replay = state.replay.push(tr)
   reward_stats = _update_reward_stats(config, state, tr)
-  data = tpo_data(config, networks, params, obs_stats, reward_stats, replay, tr)
+  current = tr if config.tpo_ppo_coef > 0 else None  # only the PPO term reads it
+  data = tpo_data(config, networks, params, obs_stats, reward_stats, replay, current)
   params, opt_state, sgd_metrics = sgd(
     config,
     tpo_loss_fn(config, networks),
