@@ -78,6 +78,30 @@ def clipped_value_error(
   return jnp.maximum(jnp.square(clipped - targets), jnp.square(values - targets))
 
 
+def clipped_surrogate(
+  ratio: jax.Array,
+  advantage: jax.Array,
+  clip_eps: float,
+  normalize: bool,
+  weight: jax.Array | None = None,
+) -> jax.Array:
+  """L^CLIP of Eq. (7): E[max(-τ A, -clip(τ, 1-ε, 1+ε) A)] over [M] samples, the advantages
+  standardised over them if `normalize`; with `weight` (0/1, [M]) over the weighted ones only."""
+  adv = advantage
+  if weight is None:
+    if normalize:
+      adv = (adv - jnp.mean(adv)) / (jnp.std(adv) + 1e-8)
+    clipped_ratio = jnp.clip(ratio, 1 - clip_eps, 1 + clip_eps)
+    return jnp.mean(jnp.maximum(-ratio * adv, -clipped_ratio * adv))
+  n = jnp.maximum(jnp.sum(weight), 1.0)
+  if normalize:
+    adv_mean = jnp.sum(weight * adv) / n
+    adv_std = jnp.sqrt(jnp.sum(weight * jnp.square(adv - adv_mean)) / n)
+    adv = (adv - adv_mean) / (adv_std + 1e-8)
+  clipped_ratio = jnp.clip(ratio, 1 - clip_eps, 1 + clip_eps)
+  return jnp.sum(weight * jnp.maximum(-ratio * adv, -clipped_ratio * adv)) / n
+
+
 @struct.dataclass
 class PPOBatch:
   obs: jax.Array  # [M, O] normalised observations, as the policy saw them
@@ -103,11 +127,7 @@ def ppo_loss(
   mean, std = networks.policy(params, batch.obs)
   log_prob = networks_lib.gaussian_log_prob(mean, std, batch.action)
   ratio = jnp.exp(log_prob - batch.log_prob)
-  adv = batch.advantage
-  if normalize_advantages:
-    adv = (adv - jnp.mean(adv)) / (jnp.std(adv) + 1e-8)
-  clipped_ratio = jnp.clip(ratio, 1 - clip_eps, 1 + clip_eps)
-  surrogate = jnp.mean(jnp.maximum(-ratio * adv, -clipped_ratio * adv))
+  surrogate = clipped_surrogate(ratio, batch.advantage, clip_eps, normalize_advantages)
   values = networks.value(params, batch.obs)
   value_loss = jnp.mean(clipped_value_error(values, batch.value, batch.target, clip_eps))
   loss = surrogate + value_coef * value_loss
@@ -196,15 +216,9 @@ def tpo_loss(
     # collapsed pendulum's policy (docs/fidelity.md, "child by child", item 5).
     log_prob = networks_lib.gaussian_log_prob(mean, jax.lax.stop_gradient(std), batch.action)
     ratio = jnp.exp(log_prob - batch.log_prob)
-    adv, w = batch.advantage, batch.ppo_weight
-    n = jnp.maximum(jnp.sum(w), 1.0)
-    if normalize_advantages:
-      adv_mean = jnp.sum(w * adv) / n
-      adv_std = jnp.sqrt(jnp.sum(w * jnp.square(adv - adv_mean)) / n)
-      adv = (adv - adv_mean) / (adv_std + 1e-8)
-    clipped_ratio = jnp.clip(ratio, 1 - clip_eps, 1 + clip_eps)
-    per_surrogate = jnp.maximum(-ratio * adv, -clipped_ratio * adv)
-    surrogate = jnp.sum(w * per_surrogate) / n
+    surrogate = clipped_surrogate(
+      ratio, batch.advantage, clip_eps, normalize_advantages, batch.ppo_weight
+    )
     loss = loss + ppo_coef * surrogate
     metrics["tpo/ppo_surrogate"] = surrogate
   metrics = {
