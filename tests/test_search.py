@@ -345,6 +345,18 @@ def test_mean_child_is_the_policy_mean_at_every_node():
   assert np.all(t.children_actions[b, j, 1:] != t.children_actions[b, j, :1])
 
 
+def test_child_std_scale_narrows_the_children_around_the_policy_mean():
+  """child_std_scale=c draws a_k = mean + c * std * eps_k with the same eps: at the root every
+  child's offset from the policy mean is c times the offset it has at c = 1."""
+  config = REFERENCE_CONFIGS["all-edges-density-noise"]
+  roots = make_roots(5)
+  mean = THETA["gain"] * roots.obs[:, None, :]  # [B, 1, A]: the policy mean at each root
+  wide = run(config, roots).children_actions - mean
+  narrow = run(dataclasses.replace(config, child_std_scale=0.25), roots).children_actions - mean
+  np.testing.assert_allclose(narrow, 0.25 * wide, rtol=1e-5, atol=1e-6)
+  assert np.abs(wide).max() > 0.1  # the children are spread, so the check is not vacuous
+
+
 # ------------------------------------------------------------------------------------------------
 # 3-4. Batch independence; traced once.
 

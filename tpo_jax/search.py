@@ -134,7 +134,8 @@ class Variant(NamedTuple):
 def _sample(policy_fn: PolicyFn, priors_fn: PriorFn, obs: jax.Array, noise: jax.Array):
   """K actions a_k = mean + std * noise_k from pi(.|s) for every state obs [..., O], and priors.
 
-  Args: noise [..., K, A] standard normal draws. Returns (actions [..., K, A], priors [..., K]).
+  Args: noise [..., K, A] normal draws (std `child_std_scale`, 1: the policy's own).
+  Returns (actions [..., K, A], priors [..., K]).
   """
   mean, std = policy_fn(obs)  # [..., A]
   actions = mean[..., None, :] + std[..., None, :] * noise  # [..., K, A]
@@ -426,7 +427,7 @@ def search(
   # instead of one per round (and the loop body is cheaper to compile).
   action_size = jax.eval_shape(policy_fn, root.obs)[0].shape[-1]
   shape = (config.num_nodes, root.obs.shape[0], config.num_actions, action_size)
-  gaussian = jax.random.normal(key_actions, shape)  # [N, B, K, A]
+  gaussian = config.child_std_scale * jax.random.normal(key_actions, shape)  # [N, B, K, A]
   if config.mean_child:  # a_0 = mean + std * 0: the policy's own choice is always a candidate
     gaussian = gaussian.at[:, :, 0, :].set(0.0)
   v = variant(config)

@@ -99,6 +99,12 @@ class SearchConfig:
   mean_child: bool = setting(
     False, "child 0 of every node is the policy's mean action (the other K - 1 sampled)"
   )
+  child_std_scale: float = setting(
+    1.0,
+    "the children are drawn from N(mean, (scale * std)^2): 1 is the policy itself (the paper);"
+    " < 1 samples them nearer the policy's mean (docs/search.md)",
+    positive(),
+  )
   lookahead: int = setting(
     0,
     "steps of the policy's mean rolled from every stepped child before the critic bootstraps"
