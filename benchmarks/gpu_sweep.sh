@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # A sweep (tpo_jax.sweep) in one device call: run SPEC for at most WALL_S seconds (SIGINT: the
-# current run saves a checkpoint; rerunning the same call from the returned archive resumes it),
-# then pack the results folder, without TensorBoard events, as $OUT/NAME.tar.gz (checkpoints
-# are left out unless KEEP_CKPT=1: a finished sweep's report needs only the metrics).
+# current run saves a checkpoint), then pack the results folder, without TensorBoard events, as
+# $OUT/NAME.tar.gz. Checkpoints are left out unless KEEP_CKPT=1: a finished sweep's report needs
+# only the metrics. To go on with one stopped at the wall time, pack it with KEEP_CKPT=1, copy the
+# archive to .carry/NAME.tar.gz, carry [".whl", ".carry"] and repeat the call: finished runs are
+# skipped and the stopped one resumes from its checkpoint.
 #
 #   bash benchmarks/gpu_sweep.sh NAME WALL_S SPEC [tpo_jax.sweep run flags, e.g. --seeds 0-4
 #        --set num_simulations=32]
