@@ -88,18 +88,17 @@ def clipped_surrogate(
   """L^CLIP of Eq. (7): E[max(-τ A, -clip(τ, 1-ε, 1+ε) A)] over [M] samples, the advantages
   standardised over them if `normalize`; with `weight` (0/1, [M]) over the weighted ones only."""
   adv = advantage
-  if weight is None:
-    if normalize:
-      adv = (adv - jnp.mean(adv)) / (jnp.std(adv) + 1e-8)
-    clipped_ratio = jnp.clip(ratio, 1 - clip_eps, 1 + clip_eps)
-    return jnp.mean(jnp.maximum(-ratio * adv, -clipped_ratio * adv))
-  n = jnp.maximum(jnp.sum(weight), 1.0)
+  n = None if weight is None else jnp.maximum(jnp.sum(weight), 1.0)
   if normalize:
-    adv_mean = jnp.sum(weight * adv) / n
-    adv_std = jnp.sqrt(jnp.sum(weight * jnp.square(adv - adv_mean)) / n)
+    if weight is None:
+      adv_mean, adv_std = jnp.mean(adv), jnp.std(adv)
+    else:
+      adv_mean = jnp.sum(weight * adv) / n
+      adv_std = jnp.sqrt(jnp.sum(weight * jnp.square(adv - adv_mean)) / n)
     adv = (adv - adv_mean) / (adv_std + 1e-8)
   clipped_ratio = jnp.clip(ratio, 1 - clip_eps, 1 + clip_eps)
-  return jnp.sum(weight * jnp.maximum(-ratio * adv, -clipped_ratio * adv)) / n
+  per_sample = jnp.maximum(-ratio * adv, -clipped_ratio * adv)  # [M]
+  return jnp.mean(per_sample) if weight is None else jnp.sum(weight * per_sample) / n
 
 
 @struct.dataclass

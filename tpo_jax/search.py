@@ -427,7 +427,9 @@ def search(
   # instead of one per round (and the loop body is cheaper to compile).
   action_size = jax.eval_shape(policy_fn, root.obs)[0].shape[-1]
   shape = (config.num_nodes, root.obs.shape[0], config.num_actions, action_size)
-  gaussian = config.child_std_scale * jax.random.normal(key_actions, shape)  # [N, B, K, A]
+  gaussian = jax.random.normal(key_actions, shape)  # [N, B, K, A]
+  if config.child_std_scale != 1.0:  # children nearer the policy's mean (docs/search.md)
+    gaussian = config.child_std_scale * gaussian
   if config.mean_child:  # a_0 = mean + std * 0: the policy's own choice is always a candidate
     gaussian = gaussian.at[:, :, 0, :].set(0.0)
   v = variant(config)
