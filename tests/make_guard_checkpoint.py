@@ -4,6 +4,7 @@ run of that task at its switch (128 envs x 16 steps, 50 PPO iterations).
 
   pendulum  train return about -275, deterministic about -193 (about a minute on CPU)
   reacher   brax's MJX reacher at solver 2 / 5, 50-step episodes (about two minutes on CPU)
+  cartpole_swingup  the Control Suite's swing-up on MJX, 200-step episodes (about two minutes)
 
   python tests/make_guard_checkpoint.py [pendulum|reacher ...]   (default: all)
 """
@@ -29,7 +30,7 @@ OVERRIDES = {
   "num_simulations": 8,
   "num_actions": 8,
 }
-TASKS = ("pendulum", "reacher")
+TASKS = ("pendulum", "reacher", "cartpole_swingup")
 PPO_ITERATIONS = 50
 
 

@@ -181,7 +181,8 @@ def test_help_gives_each_flag_its_meaning_and_shows_presets_envs_and_modes():
   for words in (
     "smoke a whole run in a minute on CPU",
     "fast many envs for GPU throughput",
-    "ant, halfcheetah, hopper, humanoid, inverted_double_pendulum, reacher, swimmer, walker2d, "
+    "ant, cartpole_swingup, halfcheetah, hopper, humanoid, inverted_double_pendulum, reacher, "
+    "swimmer, walker2d, "
     "mountaincar, pendulum, point",
     "pair PPO for the whole budget",
     "only these may change: total_steps",

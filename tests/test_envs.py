@@ -10,7 +10,9 @@ from tpo_jax import envs
 
 
 def test_unknown_env_lists_valid_names():
-  with pytest.raises(ValueError, match="unknown env 'Ant-v2'; valid envs: ant, halfcheetah"):
+  with pytest.raises(
+    ValueError, match="unknown env 'Ant-v2'; valid envs: ant, cartpole_swingup, halfcheetah"
+  ):
     envs.load("Ant-v2")
 
 
@@ -56,7 +58,8 @@ def test_every_mjx_env_has_the_papers_action_space(name):
 
 def test_the_paper_tasks_and_the_small_mjx_tasks_are_all_registered():
   assert set(envs.PAPER_SIZES) < set(envs.MJX_ENVS)
-  assert set(envs.MJX_ENVS) - set(envs.PAPER_SIZES) == {"inverted_double_pendulum", "reacher"}
+  small = {"cartpole_swingup", "inverted_double_pendulum", "reacher"}
+  assert set(envs.MJX_ENVS) - set(envs.PAPER_SIZES) == small
 
 
 @pytest.mark.parametrize(
@@ -114,6 +117,41 @@ def test_reacher_reward_is_the_tips_distance_and_control_cost():
     assert float(s.done) == 0.0
   s = step(s, a)
   assert (float(s.terminated), float(s.truncated), int(s.time)) == (0.0, 1.0, 50)
+
+
+def test_control_suite_tolerance_known_values():
+  """The Control Suite's shaped terms: 1 at the target, 0.1 at the margin (gaussian), 1 - d^2
+  inside the margin and 0 beyond it (quadratic)."""
+  tol = envs._tolerance
+  x = jnp.array([0.0, 2.0, -2.0, 4.0])
+  np.testing.assert_allclose(tol(x, 2.0), [1.0, 0.1, 0.1, 0.1**4], rtol=1e-5)
+  x = jnp.array([0.0, 0.5, -1.0, 1.5])
+  np.testing.assert_allclose(tol(x, 1.0, "quadratic"), [1.0, 0.75, 0.0, 0.0], atol=1e-7)
+
+
+@pytest.mark.mjx
+def test_cartpole_swingup_starts_hanging_scores_one_upright_and_truncates():
+  """The pole starts hanging (reward about 0); held upright at rest it scores the maximum, 1 a
+  step; 200 steps of 0.05 s end in a time limit, never a termination. The XML's solver 1 / 4 is
+  the config's (no ENV_DIFFS solver)."""
+  from tpo_jax import config as config_lib
+
+  env = envs.for_config(config_lib.make("cartpole_swingup"))
+  assert (env.observation_size, env.action_size, env.episode_length) == (5, 1, 200)
+  assert envs.solver_of(env) == (1, 4) and abs(float(env.dt) - 0.05) < 1e-6
+  step = jax.jit(env.step)
+  s = jax.jit(env.reset)(jax.random.PRNGKey(0))
+  np.testing.assert_allclose(s.obs[1], -1.0, atol=1e-3)  # cos(theta): hanging down
+  s = step(s, jnp.zeros(1))
+  assert 0.0 <= float(s.reward) < 1e-3
+  up = s.replace(
+    core=s.core.replace(pipeline_state=env._env.pipeline_init(jnp.zeros(2), jnp.zeros(2)))
+  )
+  assert float(step(up, jnp.zeros(1)).reward) > 0.999
+  assert float(step(up, jnp.ones(1)).reward) < 0.81  # small control: (4 + 0) / 5 at |u| = 1
+  for _ in range(199):
+    s = step(s, jnp.zeros(1))
+  assert (float(s.terminated), float(s.truncated), int(s.time)) == (0.0, 1.0, 200)
 
 
 # Stepping compiles MJX (15-30 s per task on CPU): the default run steps the headline task and

@@ -237,6 +237,9 @@ ENV_DIFFS: dict[str, dict[str, dict[str, Any]]] = {
   # leave PPO below the good return on both, still learning (2 min per 5-seed PPO run).
   "inverted_double_pendulum": {"*": {"solver_iterations": 2, "solver_ls_iterations": 5}},
   "reacher": {"*": {"episode_length": 50, "solver_iterations": 2, "solver_ls_iterations": 5}},
+  # DeepMind Control's swing-up, 10 s at 0.05 s a step; its XML asks for 1 / 4 itself (one joint
+  # limit, no contact).
+  "cartpole_swingup": {"*": {"episode_length": 200}},
   "point": {
     "*": {"episode_length": 50},
     "paper": {"total_steps": 2048 * 40, "num_envs": 64, "unroll_length": 32},

@@ -280,6 +280,60 @@ def _make_mjx_swimmer():
   return MjxSwimmer()
 
 
+def _tolerance(x: jax.Array, margin: float, sigmoid: str = "gaussian") -> jax.Array:
+  """DeepMind Control's shaped reward term for a target at 0: 1 at x = 0, falling with |x| / margin
+  to 0.1 at the margin (gaussian) or to 0 at it (quadratic, 0 beyond)."""
+  d = jnp.abs(x) / margin
+  if sigmoid == "gaussian":
+    return jnp.exp(-0.5 * jnp.square(d) * (-2.0 * jnp.log(0.1)))
+  return jnp.where(d < 1.0, 1.0 - jnp.square(d), 0.0)  # quadratic
+
+
+def _make_mjx_cartpole_swingup(n_frames: int = 5):
+  """DeepMind Control's cartpole swing-up on MJX (`assets/cartpole.xml`), a proving-ground task.
+
+  The pole starts hanging down (angle pi + 0.01 N(0, 1), cart and velocities 0.01 N(0, 1)); the
+  smooth reward, each term in [0, 1] as the Control Suite's, is
+    upright (1 + cos theta) / 2  x  centered (1 + tol(x, 2)) / 2  x  small control (4 + tol_q(u, 1))
+    / 5  x  small velocity (1 + tol(theta_dot, 5)) / 2,
+  at most 1 a step. Observation (5): cart position, cos and sin of the pole's angle, cart and pole
+  velocities. Physics at 0.01 s, `n_frames` = 5 physics steps per action (control at 0.05 s, as
+  Pendulum-v1; the Control Suite acts every 0.01 s), no termination.
+  """
+  from brax.envs.base import PipelineEnv, State
+  from brax.io import mjcf
+  from etils import epath
+
+  class MjxCartpoleSwingup(PipelineEnv):
+    def __init__(self):
+      sys = mjcf.load(epath.resource_path("tpo_jax") / "assets/cartpole.xml")
+      super().__init__(sys=sys, backend="mjx", n_frames=n_frames)
+
+    def reset(self, rng):
+      k1, k2 = jax.random.split(rng)
+      qpos = jnp.array([0.0, jnp.pi]) + 0.01 * jax.random.normal(k1, (2,))
+      qvel = 0.01 * jax.random.normal(k2, (2,))
+      ps = self.pipeline_init(qpos, qvel)
+      zero = jnp.zeros(())
+      return State(ps, self._obs(ps), zero, zero, {"upright": zero})
+
+    def step(self, state, action):
+      ps = self.pipeline_step(state.pipeline_state, action)
+      upright = (1.0 + jnp.cos(ps.q[1])) / 2.0
+      centered = (1.0 + _tolerance(ps.q[0], 2.0)) / 2.0
+      small_control = (4.0 + _tolerance(action[0], 1.0, "quadratic")) / 5.0
+      small_velocity = (1.0 + _tolerance(ps.qd[1], 5.0)) / 2.0
+      reward = upright * centered * small_control * small_velocity
+      obs = self._obs(ps)
+      return state.replace(pipeline_state=ps, obs=obs, reward=reward, metrics={"upright": upright})
+
+    def _obs(self, ps):
+      q, qd = ps.q, ps.qd
+      return jnp.stack([q[0], jnp.cos(q[1]), jnp.sin(q[1]), qd[0], qd[1]])
+
+  return MjxCartpoleSwingup()
+
+
 def _brax(name: str) -> Callable[[], Any]:
   def make():
     from brax import envs as brax_envs
@@ -292,6 +346,9 @@ def _brax(name: str) -> Callable[[], Any]:
 # name -> constructor of the inner brax env (built lazily: MJX model building takes seconds).
 _MJX_TASKS: dict[str, Callable[[], Any]] = {
   "ant": _brax("ant"),
+  # Not in the paper: DeepMind Control's cartpole swing-up (docs/fidelity.md, "New proving-ground
+  # tasks"); 200 steps of 0.05 s, as the Control Suite's 10 s.
+  "cartpole_swingup": _make_mjx_cartpole_swingup,
   "halfcheetah": _brax("halfcheetah"),
   "hopper": _brax("hopper"),
   "humanoid": _brax("humanoid"),
@@ -303,8 +360,8 @@ _MJX_TASKS: dict[str, Callable[[], Any]] = {
   "swimmer": _make_mjx_swimmer,
   "walker2d": _brax("walker2d"),
 }
-# Time limits other than 1000 steps (Gym's): Reacher-v2's 50.
-_MJX_EPISODE_LENGTHS: dict[str, int] = {"reacher": 50}
+# Time limits other than 1000 steps (Gym's): Reacher-v2's 50, the swing-up's 10 s.
+_MJX_EPISODE_LENGTHS: dict[str, int] = {"reacher": 50, "cartpole_swingup": 200}
 _TINY_TASKS: dict[str, Callable[..., Env]] = {"point": PointEnv}
 # name -> gymnax id of the proving-ground tasks.
 _GYMNAX_TASKS: dict[str, str] = {
