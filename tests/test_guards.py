@@ -1,6 +1,7 @@
 """Regression guards: a few TPO iterations from a saved PPO checkpoint (tests/data/<task>_ppo,
 tests/make_guard_checkpoint.py) must keep the policy's std and must not lower the deterministic
-policy's return. One CPU-sized task of each kind: pendulum (gymnax) and reacher (MJX)."""
+policy's return. CPU-sized tasks of each kind: pendulum (gymnax), reacher and the cartpole swing-up
+(MJX)."""
 
 import json
 import os
@@ -95,5 +96,20 @@ def test_tpo_from_a_saved_reacher_checkpoint_keeps_std_and_deterministic_return(
   CPU (2026-12-16): 8 default TPO iterations -7.26 -> -6.96, std 0.19 -> 0.20; 8 more PPO
   iterations from the same checkpoint -7.16."""
   (std_before, ret_before), (std_after, ret_after) = reacher_guard
+  assert std_after > 0.5 * std_before, (std_before, std_after)
+  assert ret_after >= ret_before, (ret_before, ret_after)
+
+
+@pytest.fixture(scope="module")
+def cartpole_guard():
+  return tpo_from_saved_checkpoint("cartpole_swingup")
+
+
+def test_tpo_from_a_saved_cartpole_checkpoint_keeps_std_and_deterministic_return(cartpole_guard):
+  """The same guard on the Control Suite's cartpole swing-up (MJX, solver 1 / 4, 200-step
+  episodes), its checkpoint seed 0 of the suite's run at the switch (50 PPO iterations).
+  Measured on CPU (2026-12-17): 8 default TPO iterations 97.7 -> 120.1, std 0.41 -> 0.40; 8 more
+  PPO iterations from the same checkpoint 102.5."""
+  (std_before, ret_before), (std_after, ret_after) = cartpole_guard
   assert std_after > 0.5 * std_before, (std_before, std_after)
   assert ret_after >= ret_before, (ret_before, ret_after)
