@@ -1,4 +1,4 @@
-"""Environment registry: the paper's six MJX locomotion tasks, two small MJX tasks and the gymnax
+"""Environment registry: the paper's six MJX locomotion tasks, three small MJX tasks and the gymnax
 tasks of the CPU proving ground, and a tiny pure-JAX task for tests.
 
 Every env exposes the same small, pure interface, for one (unbatched) environment:
