@@ -21,20 +21,25 @@ from tpo_jax import envs, rollout
 from tpo_jax import networks as networks_lib
 
 
-def actors(ag: agent_lib.Agent):
-  """(mean actor, sampling actor) in rollout's signature."""
+def sampled_actor(networks, params):
+  """The stochastic policy in rollout's actor signature: a sample of N(mean, std^2)."""
 
-  def sampled(key, obs, state):
+  def act(key, obs, state):
     del state
-    mean, std = ag.networks.policy(ag.params, obs)
+    mean, std = networks.policy(params, obs)
     return networks_lib.sample_action(key, mean, std), {}
 
-  return agent_lib.mean_actor(ag.networks, ag.params), sampled
+  return act
 
 
-def evaluate(env, act, obs_stats, key, episodes: int) -> float:
-  run = jax.jit(lambda k: rollout.evaluate(env, act, obs_stats, k, episodes))
-  return float(run(key)["eval/return"])
+def make_evaluator(env, networks, make_actor, episodes: int):
+  """(params, obs_stats, key) -> eval return, compiled once and reused for every seed."""
+  run = jax.jit(
+    lambda params, obs_stats, key: rollout.evaluate(
+      env, make_actor(networks, params), obs_stats, key, episodes
+    )["eval/return"]
+  )
+  return lambda params, obs_stats, key: float(run(params, obs_stats, key))
 
 
 def main(argv=None):
@@ -44,13 +49,17 @@ def main(argv=None):
   args = p.parse_args(argv)
   for branch in ("ppo", "tpo"):
     path = os.path.join(args.run, branch, "checkpoints")
-    seeds = agent_lib.load_agent(path).config.num_seeds
+    first = agent_lib.load_agent(path)  # seed 0; the seeds share env and network shapes
+    env = envs.for_config(first.config)
+    evaluators = [
+      make_evaluator(env, first.networks, make, args.episodes)
+      for make in (agent_lib.mean_actor, sampled_actor)
+    ]
+    key = jax.random.PRNGKey(first.config.eval_seed)
     rows = []
-    for i in range(seeds):
-      ag = agent_lib.load_agent(path, seed_index=i)
-      env = envs.for_config(ag.config)
-      key = jax.random.PRNGKey(ag.config.eval_seed)
-      returns = [evaluate(env, act, ag.obs_stats, key, args.episodes) for act in actors(ag)]
+    for i in range(first.config.num_seeds):
+      ag = first if i == 0 else agent_lib.load_agent(path, seed_index=i)
+      returns = [run(ag.params, ag.obs_stats, key) for run in evaluators]
       std = jnp.mean(ag.networks.policy(ag.params, jnp.zeros((1, env.observation_size)))[1])
       rows.append(
         f"seed {ag.config.seed + i}: mean {returns[0]:.1f}, sampled {returns[1]:.1f}"
