@@ -357,6 +357,24 @@ def test_child_std_scale_narrows_the_children_around_the_policy_mean():
   assert np.abs(wide).max() > 0.1  # the children are spread, so the check is not vacuous
 
 
+def test_clip_targets_average_the_actions_the_env_plays():
+  """clip_targets: the same search, and mu_TS = sum_k w_k clip(a_k, -1, 1), the visit-weighted
+  mean of what the env played; without it the children beyond the box pull mu_TS past the edge."""
+  config = REFERENCE_CONFIGS["all-edges-density-noise"]
+  roots = make_roots(5)
+  free = run(config, roots)
+  clipped = run(dataclasses.replace(config, clip_targets=True), roots)
+  np.testing.assert_array_equal(free.visits, clipped.visits)
+  np.testing.assert_array_equal(free.children_actions, clipped.children_actions)
+  w = free.visits / free.visits.sum(-1, keepdims=True)  # [B, K]
+  a = np.asarray(free.children_actions)  # [B, K, A]
+  np.testing.assert_allclose(free.mean, np.sum(w[..., None] * a, 1), rtol=1e-5, atol=1e-6)
+  expected = np.sum(w[..., None] * np.clip(a, -1.0, 1.0), 1)
+  np.testing.assert_allclose(clipped.mean, expected, rtol=1e-5, atol=1e-6)
+  assert np.all(np.abs(clipped.mean) <= 1.0)
+  assert np.abs(a).max() > 1.0 and np.abs(free.mean - clipped.mean).max() > 1e-3  # not vacuous
+
+
 # ------------------------------------------------------------------------------------------------
 # 3-4. Batch independence; traced once.
 
