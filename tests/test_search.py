@@ -357,13 +357,15 @@ def test_child_std_scale_narrows_the_children_around_the_policy_mean():
   assert np.abs(wide).max() > 0.1  # the children are spread, so the check is not vacuous
 
 
-def test_clip_targets_average_the_actions_the_env_plays():
+def test_clip_targets_average_the_actions_the_env_plays_and_clip_mean_stops_at_the_edge():
   """clip_targets: the same search, and mu_TS = sum_k w_k clip(a_k, -1, 1), the visit-weighted
-  mean of what the env played; without it the children beyond the box pull mu_TS past the edge."""
+  mean of what the env played; without it the children beyond the box pull mu_TS past the edge.
+  clip_mean: the same search, and clip(mu_TS, -1, 1), at the edge where the average is beyond it."""
   config = REFERENCE_CONFIGS["all-edges-density-noise"]
   roots = make_roots(5)
-  free = run(config, roots)
-  clipped = run(dataclasses.replace(config, clip_targets=True), roots)
+  theta = dict(THETA, gain=-2.0)  # a policy that pushes past the box: |mean| up to 2
+  free = run(config, roots, theta=theta)
+  clipped = run(dataclasses.replace(config, clip_targets=True), roots, theta=theta)
   np.testing.assert_array_equal(free.visits, clipped.visits)
   np.testing.assert_array_equal(free.children_actions, clipped.children_actions)
   w = free.visits / free.visits.sum(-1, keepdims=True)  # [B, K]
@@ -373,6 +375,10 @@ def test_clip_targets_average_the_actions_the_env_plays():
   np.testing.assert_allclose(clipped.mean, expected, rtol=1e-5, atol=1e-6)
   assert np.all(np.abs(clipped.mean) <= 1.0)
   assert np.abs(a).max() > 1.0 and np.abs(free.mean - clipped.mean).max() > 1e-3  # not vacuous
+  at_edge = run(dataclasses.replace(config, clip_mean=True), roots, theta=theta)
+  np.testing.assert_array_equal(free.visits, at_edge.visits)
+  np.testing.assert_array_equal(at_edge.mean, np.clip(free.mean, -1.0, 1.0))
+  assert np.any(np.abs(free.mean) > 1.0)  # some averages are beyond the edge
 
 
 # ------------------------------------------------------------------------------------------------

@@ -455,6 +455,8 @@ def search(
     priors = tree.children_priors[:, Tree.ROOT_INDEX]
     mean_weights = tree_lib.regularized_policy(q_puct, priors, visits, config.c_puct)
   mean, std = tree_lib.root_statistics(tree, config.sigma_target, clip, mean_weights)
+  if config.clip_mean:  # the box's edge, not past it: no return reaches a mean beyond it
+    mean = jnp.clip(mean, -1.0, 1.0)
   if config.sigma_target == "policy":  # sigma_TS := the std of the policy that searched
     std = policy_fn(root.obs)[1]
   elif config.sigma_target == "bounded":  # the visits' spread, a bounded step from that std

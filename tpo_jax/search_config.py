@@ -112,6 +112,7 @@ class SearchConfig:
     at_least(0),
   )
   clip_targets: bool = setting(False, "mu_TS of the played actions, clipped to [-1, 1]")
+  clip_mean: bool = setting(False, "mu_TS itself clipped to [-1, 1], after the average")
 
   def __post_init__(self):
     settings.check(self, SearchConfigError)  # each field's own range
