@@ -23,10 +23,8 @@ from tpo_jax import rollout as rollout_lib
 
 
 def evaluate(path: str, solvers, episodes: int, seed: int) -> list[dict]:
-  first = agent_lib.load_agent(path)
   rows = []
-  for index in range(first.config.num_seeds):
-    agent = first if index == 0 else agent_lib.load_agent(path, seed_index=index)
+  for index, agent in enumerate(agent_lib.load_agents(path)):  # the checkpoint read once
     act = agent_lib.mean_actor(agent.networks, agent.params)
     for solver in solvers:
       env = envs.load(agent.config.env, agent.config.episode_length, solver)

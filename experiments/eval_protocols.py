@@ -31,11 +31,10 @@ from tpo_jax import rollout as rollout_lib
 
 def _returns(branch: str, keys: list, episodes: int) -> np.ndarray:
   """Final deterministic return of every seed of the branch, seed i on keys[i]."""
-  first = agent_lib.load_agent(branch)
-  env = envs.for_config(first.config)
+  agents = agent_lib.load_agents(branch)  # every seed, the checkpoint read once
+  env = envs.for_config(agents[0].config)
   out = []
-  for index in range(first.config.num_seeds):
-    agent = first if index == 0 else agent_lib.load_agent(branch, seed_index=index)
+  for index, agent in enumerate(agents):
     act = agent_lib.mean_actor(agent.networks, agent.params)
     fn = functools.partial(rollout_lib.evaluate, env, act, agent.obs_stats, num_envs=episodes)
     out.append(float(jax.jit(fn)(keys[index])["eval/return"]))

@@ -51,12 +51,12 @@ def main(argv=None):
   args = p.parse_args(argv)
   for branch in ("ppo", "tpo"):
     path = os.path.join(args.run, branch, "checkpoints")
-    first = agent_lib.load_agent(path)  # seed 0; the seeds share env and network shapes
+    agents = agent_lib.load_agents(path)  # every seed, the checkpoint read once
+    first = agents[0]  # the seeds share env and network shapes
     env = envs.for_config(first.config)
     play = make_player(env, first.networks, args.episodes)
     key = jax.random.PRNGKey(first.config.eval_seed)
-    for i in range(first.config.num_seeds):
-      ag = first if i == 0 else agent_lib.load_agent(path, seed_index=i)
+    for i, ag in enumerate(agents):
       rewards, obs, mean, std = (np.asarray(x) for x in play(ag.params, ag.obs_stats, key))
       row = (
         f"{branch} seed {ag.config.seed + i}: return {rewards.sum(0).mean():.1f},"

@@ -49,7 +49,8 @@ def main(argv=None):
   args = p.parse_args(argv)
   for branch in ("ppo", "tpo"):
     path = os.path.join(args.run, branch, "checkpoints")
-    first = agent_lib.load_agent(path)  # seed 0; the seeds share env and network shapes
+    agents = agent_lib.load_agents(path)  # every seed, the checkpoint read once
+    first = agents[0]  # the seeds share env and network shapes
     env = envs.for_config(first.config)
     evaluators = [
       make_evaluator(env, first.networks, make, args.episodes)
@@ -57,8 +58,7 @@ def main(argv=None):
     ]
     key = jax.random.PRNGKey(first.config.eval_seed)
     rows = []
-    for i in range(first.config.num_seeds):
-      ag = first if i == 0 else agent_lib.load_agent(path, seed_index=i)
+    for i, ag in enumerate(agents):
       returns = [run(ag.params, ag.obs_stats, key) for run in evaluators]
       std = jnp.mean(ag.networks.policy(ag.params, jnp.zeros((1, env.observation_size)))[1])
       rows.append(

@@ -47,6 +47,35 @@ def point_run(tmp_path_factory):
   return run_dir
 
 
+def test_load_agents_reads_every_seed_of_a_vmapped_run_once(tmp_path):
+  """load_agents: one Agent per seed of a vmapped-seeds checkpoint, each what load_agent gives for
+  that seed_index; a seed the run does not hold is a one-line CheckpointError."""
+  config = config_lib.make(
+    "point",
+    overrides={
+      "num_seeds": 2,
+      "num_envs": 8,
+      "unroll_length": 8,
+      "minibatch_size": 32,
+      "num_epochs": 1,
+      "total_steps": 8 * 8 * 2,
+      "num_evals": 0,
+    },
+  )
+  train.train(config, str(tmp_path), phases=("ppo",), progress=False)
+  both = agent.load_agents(str(tmp_path))
+  assert len(both) == 2
+  for i, one in enumerate(both):
+    alone = agent.load_agent(str(tmp_path), seed_index=i)
+    equal = jax.tree.map(np.array_equal, one.params, alone.params)
+    assert all(jax.tree.leaves(equal)) and one.step == alone.step
+    assert np.array_equal(one.obs_stats.mean, alone.obs_stats.mean)
+  differ = jax.tree.map(lambda a, b: not np.array_equal(a, b), both[0].params, both[1].params)
+  assert any(jax.tree.leaves(differ))  # two seeds, two policies: the slices are not one seed's
+  with pytest.raises(checkpoint.CheckpointError, match="holds 2 seed"):
+    agent.load_agents(str(tmp_path), seed_indices=(2,))
+
+
 def _main(args, capsys):
   rc = evaluate.main([str(a) for a in args])
   out, err = capsys.readouterr()

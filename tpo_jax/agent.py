@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
@@ -78,6 +78,14 @@ def load_agent(path: str, meta: dict | None = None, seed_index: int = 0) -> Agen
   holding a policy of the sizes its config names. A vmapped-seeds run gives its seed number
   `seed_index` (0: the first, config.seed).
   """
+  return load_agents(path, meta, seed_indices=(seed_index,))[0]
+
+
+def load_agents(
+  path: str, meta: dict | None = None, seed_indices: Sequence[int] | None = None
+) -> list[Agent]:
+  """`load_agent` for several seeds of a vmapped-seeds run (default: all of them, in order), the
+  checkpoint read once."""
   if meta is None:
     directory, step, meta = checkpoint_lib.read_meta(path)
   else:
@@ -92,23 +100,27 @@ def load_agent(path: str, meta: dict | None = None, seed_index: int = 0) -> Agen
     raise CheckpointError(f"checkpoint {where} has an unusable config: {e}") from None
   sizes, params, obs_stats, reward_stats = _load_fields(raw, meta, where)
   networks = networks_lib.make_networks(*sizes, config.hidden_sizes, config.init_std)
-  if not 0 <= seed_index < config.num_seeds:
-    raise CheckpointError(
-      f"checkpoint {where} holds {config.num_seeds} seed(s); seed_index {seed_index} is not one"
-    )
-  if config.num_seeds > 1:  # a vmapped-seeds run: take one seed
-    params, obs_stats, reward_stats = jax.tree.map(
-      lambda x: x[seed_index], (params, obs_stats, reward_stats)
-    )
   expected = jax.eval_shape(networks.init, jax.random.PRNGKey(0))
   shapes = lambda tree: sorted(
     (jax.tree_util.keystr(k), np.shape(x)) for k, x in jax.tree_util.tree_leaves_with_path(tree)
   )
-  if shapes(expected) != shapes(params):
-    raise CheckpointError(
-      f"checkpoint {where}: its network parameters do not match the sizes of its config"
-    )
-  return Agent(config, networks, params, obs_stats, reward_stats, meta, where, step)
+  if seed_indices is None:
+    seed_indices = range(config.num_seeds)
+  agents = []
+  for seed_index in seed_indices:
+    if not 0 <= seed_index < config.num_seeds:
+      raise CheckpointError(
+        f"checkpoint {where} holds {config.num_seeds} seed(s); seed_index {seed_index} is not one"
+      )
+    fields = (params, obs_stats, reward_stats)
+    if config.num_seeds > 1:  # a vmapped-seeds run: take one seed
+      fields = jax.tree.map(lambda x, i=seed_index: x[i], fields)
+    if shapes(expected) != shapes(fields[0]):
+      raise CheckpointError(
+        f"checkpoint {where}: its network parameters do not match the sizes of its config"
+      )
+    agents.append(Agent(config, networks, *fields, meta, where, step))
+  return agents
 
 
 # ------------------------------------------------------------------------------------------------
