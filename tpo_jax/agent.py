@@ -100,10 +100,10 @@ def load_agents(
     raise CheckpointError(f"checkpoint {where} has an unusable config: {e}") from None
   sizes, params, obs_stats, reward_stats = _load_fields(raw, meta, where)
   networks = networks_lib.make_networks(*sizes, config.hidden_sizes, config.init_std)
-  expected = jax.eval_shape(networks.init, jax.random.PRNGKey(0))
   shapes = lambda tree: sorted(
     (jax.tree_util.keystr(k), np.shape(x)) for k, x in jax.tree_util.tree_leaves_with_path(tree)
   )
+  expected = shapes(jax.eval_shape(networks.init, jax.random.PRNGKey(0)))
   if seed_indices is None:
     seed_indices = range(config.num_seeds)
   agents = []
@@ -115,7 +115,7 @@ def load_agents(
     fields = (params, obs_stats, reward_stats)
     if config.num_seeds > 1:  # a vmapped-seeds run: take one seed
       fields = jax.tree.map(lambda x, i=seed_index: x[i], fields)
-    if shapes(expected) != shapes(fields[0]):
+    if expected != shapes(fields[0]):
       raise CheckpointError(
         f"checkpoint {where}: its network parameters do not match the sizes of its config"
       )
