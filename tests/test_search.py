@@ -381,6 +381,23 @@ def test_clip_targets_average_the_actions_the_env_plays_and_clip_mean_stops_at_t
   assert np.any(np.abs(free.mean) > 1.0)  # some averages are beyond the edge
 
 
+def test_play_target_plays_mu_ts_from_the_same_tree():
+  """play_target: the same search and targets; the played action is mu_TS, not the most visited
+  child, whose index is still reported."""
+  config = REFERENCE_CONFIGS["all-edges-density-noise"]
+  roots = make_roots(5)
+  child = run(config, roots)
+  target = run(dataclasses.replace(config, play_target=True), roots)
+  for field in ("visits", "children_actions", "mean", "std", "action_index"):
+    np.testing.assert_array_equal(getattr(child, field), getattr(target, field))
+  np.testing.assert_array_equal(target.action, child.mean)
+  picked = np.take_along_axis(
+    np.asarray(child.children_actions), child.action_index[:, None, None], 1
+  )
+  np.testing.assert_array_equal(child.action, picked[:, 0])
+  assert np.abs(child.action - child.mean).max() > 1e-3  # the two actors differ here
+
+
 # ------------------------------------------------------------------------------------------------
 # 3-4. Batch independence; traced once.
 

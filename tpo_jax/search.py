@@ -50,8 +50,8 @@ __all__ = ["SearchConfig", "SearchOutput", "make_search_fn", "search"]
 class SearchOutput:
   """One decision per env, from the root's K children."""
 
-  action: jax.Array  # [B, A] the played action (a sampled child, unsquashed)
-  action_index: jax.Array  # [B] int32 its index in 0..K-1
+  action: jax.Array  # [B, A] the played action (a sampled child, unsquashed; mu_TS if play_target)
+  action_index: jax.Array  # [B] int32 the most visited child's index in 0..K-1
   mean: jax.Array  # [B, A] mu_TS of Eq. (3)
   std: jax.Array  # [B, A] sigma_TS, visit-weighted std per dimension
   root_value: jax.Array  # [B] sum_k N_k Q_k / sum_k N_k, the value of the tree policy
@@ -464,8 +464,9 @@ def search(
     step = config.sigma_step
     std = jnp.clip(std, (1.0 - step) * policy_std, (1.0 + step) * policy_std)
   actions = tree.children_actions[:, Tree.ROOT_INDEX]  # [B, K, A]
+  played = mean if config.play_target else _gather(actions, index)
   output = SearchOutput(
-    action=_gather(actions, index),
+    action=played,
     action_index=index.astype(jnp.int32),
     mean=mean,
     std=std,

@@ -113,6 +113,11 @@ class SearchConfig:
   )
   clip_targets: bool = setting(False, "mu_TS of the played actions, clipped to [-1, 1]")
   clip_mean: bool = setting(False, "mu_TS itself clipped to [-1, 1], after the average")
+  play_target: bool = setting(
+    False,
+    "the env plays mu_TS (Eq. 3's target) instead of the most visited child (the paper's), so"
+    " the policy's mean is fitted on the states a mean-like actor reaches (docs/fidelity.md)",
+  )
 
   def __post_init__(self):
     settings.check(self, SearchConfigError)  # each field's own range
