@@ -224,6 +224,33 @@ def test_resume_falls_back_to_the_newest_intact_checkpoint(run, capsys):
   assert [r["train/iteration"] for r in _rows(run_dir)] == [1, 2, 3]
 
 
+@pytest.mark.parametrize("seeds", ["1", "2"])
+def test_tpo_restores_a_ppo_checkpoint_saved_with_another_replay_size(tmp_path, capsys, seeds):
+  # The PPO run keeps M = 0 (a buffer of one empty slot); the TPO run replays M = 2.
+  common = [*SMALL, "--num_seeds", seeds, "--run_dir", str(tmp_path)]
+  assert _main(capsys, *common, "--mode", "ppo", "--total_steps", str(IT), "--name", "p")[0] == 0
+  rc, out, err = _main(
+    capsys,
+    *common,
+    "--mode",
+    "tpo",
+    "--restore",
+    str(tmp_path / "p"),
+    "--replay_iterations",
+    "2",
+    "--total_steps",
+    str(3 * IT),
+    "--name",
+    "t",
+  )
+  assert rc == 0, err
+  assert [r["train/iteration"] for r in _rows(tmp_path / "t")] == [2, 3]
+  state = checkpoint.restore_raw(str(tmp_path / "t" / "checkpoints"))[0]
+  valid = state["replay"]["valid"]
+  assert valid.shape == ((3,) if seeds == "1" else (2, 3))
+  assert valid.sum() == 2 * int(seeds)  # the two TPO iterations' rollouts, M + 1 = 3 slots
+
+
 def test_restore_from_a_damaged_checkpoint_is_refused_before_anything(run, tmp_path, capsys):
   _, run_dir = run
   _truncate_an_array_file(run_dir / "checkpoints" / "3")

@@ -212,6 +212,27 @@ def test_default_tpo_improves_on_a_lightly_trained_point_policy():
   assert after > before + 0.3, (before, after)
 
 
+def test_replay_resized_keeps_the_newest_rollouts_in_order():
+  # Slots hold rollouts tagged 1..5 pushed into a buffer of 3: slots [4, 5, 3], cursor 2.
+  replay = train_step.Replay.init(3, 1, 1, 1, 1)
+  for tag in range(1, 6):
+    replay = replay.replace(
+      obs=replay.obs.at[replay.cursor].set(tag),
+      valid=replay.valid.at[replay.cursor].set(1.0),
+      cursor=(replay.cursor + 1) % 3,
+    )
+  tags = lambda r: r.obs[:, 0, 0, 0].tolist()
+  assert tags(replay) == [4, 5, 3] and int(replay.cursor) == 2
+  bigger = replay.resized(5)  # oldest first, two empty slots after them, next write at 3
+  assert tags(bigger) == [3, 4, 5, 0, 0] and bigger.valid.tolist() == [1, 1, 1, 0, 0]
+  assert int(bigger.cursor) == 3
+  smaller = replay.resized(2)  # the newest two; the next write overwrites the older, 4
+  assert tags(smaller) == [4, 5] and smaller.valid.tolist() == [1, 1]
+  assert int(smaller.cursor) == 0
+  empty = train_step.Replay.init(1, 1, 1, 1, 1).resized(3)  # a PPO checkpoint's buffer
+  assert empty.valid.tolist() == [0, 0, 0] and empty.obs.shape == (3, 1, 1, 1)
+
+
 def test_replay_keeps_raw_observations_normalised_with_current_statistics():
   """A stored rollout must be seen through the statistics of the iteration that trains on it."""
   from tpo_jax import normalizer

@@ -546,9 +546,25 @@ def _build(
   print(parallel.describe(mesh, config.num_envs))
   state = init_fn(keys)
   if source:
+    if meta is None:
+      meta = checkpoint_lib.read_meta(source)[2]
+    # The replay buffer holds M + 1 rollouts; a checkpoint saved with another M (every PPO one
+    # holds none) is read at its own size and resized (`Replay.resized`).
+    saved = meta["config"].get("replay_iterations", 0) + 1
+    want = config.replay_iterations + 1
+    batched = config.num_seeds > 1
+    target = state
+    if saved != want:
+      init = lambda _: train_step_lib.Replay.init(
+        saved, config.unroll_length, config.num_envs, env.observation_size, env.action_size
+      )
+      target = state.replace(replay=jax.vmap(init)(keys) if batched else init(None))
     # orbax reads each array straight onto this mesh's sharding (the target's), whatever the
     # device count of the run that saved it; device_put also places the zero-size leaves.
-    state, _ = checkpoint_lib.restore(source, state, expected, meta)
+    state, _ = checkpoint_lib.restore(source, target, expected, meta)
+    if saved != want:
+      resize = lambda r: r.resized(want)
+      state = state.replace(replay=(jax.vmap(resize) if batched else resize)(state.replay))
     state = jax.device_put(state, shardings)
   return state, step_fn
 

@@ -70,6 +70,16 @@ class Replay:
       cursor=jnp.zeros((), jnp.int32),
     )
 
+  def resized(self, size: int) -> Replay:
+    """The same buffer with room for `size` rollouts: the newest min(R, size) slots kept, oldest
+    first, so a checkpoint saved with another M (a PPO one holds no rollout) can go on."""
+    old = self.valid.shape[0]
+    n = min(old, size)
+    order = (self.cursor - n + jnp.arange(n)) % old  # chronological, newest last
+    take = lambda x: jnp.zeros((size,) + x.shape[1:], x.dtype).at[:n].set(x[order])
+    leaves = {f: take(getattr(self, f)) for f in _SLOT_FIELDS}
+    return Replay(**leaves, cursor=jnp.asarray(n % size, jnp.int32))
+
   def push(self, tr: rollout_lib.Transition) -> Replay:
     """Writes a search rollout ([T, B] leaves) over the oldest slot."""
     slot = self.cursor
@@ -85,6 +95,9 @@ class Replay:
       valid=self.valid.at[slot].set(1.0),
       cursor=(slot + 1) % self.valid.shape[0],
     )
+
+
+_SLOT_FIELDS = ("obs", "mu", "sigma", "reward", "terminated", "done", "next_obs", "valid")
 
 
 @struct.dataclass
