@@ -552,19 +552,17 @@ def _build(
     # holds none) is read at its own size and resized (`Replay.resized`).
     saved = meta["config"].get("replay_iterations", 0) + 1
     want = config.replay_iterations + 1
-    batched = config.num_seeds > 1
-    target = state
-    if saved != want:
-      init = lambda _: train_step_lib.Replay.init(
-        saved, config.unroll_length, config.num_envs, env.observation_size, env.action_size
-      )
-      target = state.replace(replay=jax.vmap(init)(keys) if batched else init(None))
+
+    def resized(state, size):
+      fn = lambda r: r.resized(size)
+      return state.replace(replay=(jax.vmap(fn) if config.num_seeds > 1 else fn)(state.replay))
+
     # orbax reads each array straight onto this mesh's sharding (the target's), whatever the
     # device count of the run that saved it; device_put also places the zero-size leaves.
+    target = state if saved == want else resized(state, saved)  # the fresh buffer is empty
     state, _ = checkpoint_lib.restore(source, target, expected, meta)
     if saved != want:
-      resize = lambda r: r.resized(want)
-      state = state.replace(replay=(jax.vmap(resize) if batched else resize)(state.replay))
+      state = resized(state, want)
     state = jax.device_put(state, shardings)
   return state, step_fn
 

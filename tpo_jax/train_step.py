@@ -19,6 +19,7 @@ pure-PPO run then never compiles the search).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Sequence
@@ -77,8 +78,8 @@ class Replay:
     n = min(old, size)
     order = (self.cursor - n + jnp.arange(n)) % old  # chronological, newest last
     take = lambda x: jnp.zeros((size,) + x.shape[1:], x.dtype).at[:n].set(x[order])
-    leaves = {f: take(getattr(self, f)) for f in _SLOT_FIELDS}
-    return Replay(**leaves, cursor=jnp.asarray(n % size, jnp.int32))
+    slots = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "cursor"}
+    return Replay(**jax.tree.map(take, slots), cursor=jnp.asarray(n % size, jnp.int32))
 
   def push(self, tr: rollout_lib.Transition) -> Replay:
     """Writes a search rollout ([T, B] leaves) over the oldest slot."""
@@ -95,9 +96,6 @@ class Replay:
       valid=self.valid.at[slot].set(1.0),
       cursor=(slot + 1) % self.valid.shape[0],
     )
-
-
-_SLOT_FIELDS = ("obs", "mu", "sigma", "reward", "terminated", "done", "next_obs", "valid")
 
 
 @struct.dataclass
