@@ -346,5 +346,9 @@
   }, { passive: false });
   window.addEventListener("resize", resize);
   resize();
+  // The first frame is drawn now, not on the first animation frame: a page that is loaded,
+  // printed or captured before the browser schedules one (a busy or headless one) shows it.
+  draw();
+  dirty = false;
   requestAnimationFrame(tick);
 })();
