@@ -1,5 +1,6 @@
 """The jitted train step on the tiny env: it learns, is traced once, and is deterministic."""
 
+import dataclasses
 import json
 import os
 
@@ -305,3 +306,78 @@ def test_tpo_ppo_term_sees_the_current_rollout_with_the_searching_policy():
   np.testing.assert_allclose(data.advantage[1], losses.gae(*args, 1.0)[0], rtol=1e-5, atol=1e-6)
   np.testing.assert_allclose(data.target[1], losses.gae(*args, c.gae_lambda)[1], rtol=1e-5)
   assert c.tpo_ppo_gae_lambda == 1.0 and c.gae_lambda != 1.0
+
+
+def test_unscored_envs_finish_episodes_without_entering_train_return():
+  """rollout's `scored` mask: a finished episode of an unscored env resets its running return
+  and is not recorded; the scored envs' are, in order."""
+  from tpo_jax import rollout as rollout_lib
+
+  stats = rollout_lib.init_episode_stats(3)
+  done = jnp.zeros(3)
+  scored = jnp.array([False, True, True])
+  stats = rollout_lib._record_episodes(stats, jnp.array([1.0, 2.0, 3.0]), done, scored)
+  stats = rollout_lib._record_episodes(stats, jnp.array([10.0, 20.0, 0.5]), jnp.ones(3), scored)
+  np.testing.assert_array_equal(stats.running_return, 0.0)  # every episode ended
+  assert int(stats.num_finished) == 2
+  np.testing.assert_array_equal(stats.recent_returns[:3], [22.0, 3.5, 0.0])
+  metrics = rollout_lib.episode_metrics(stats)
+  assert float(metrics["train/return"]) == pytest.approx((22.0 + 3.5) / 2)
+  everyone = rollout_lib._record_episodes(
+    rollout_lib.init_episode_stats(3), jnp.ones(3), jnp.ones(3)
+  )
+  assert int(everyone.num_finished) == 3
+
+
+def test_mean_played_envs_play_the_policy_mean_and_keep_the_search_targets():
+  """mean_play_fraction: the first floor(f * B) envs play the policy's mean; every env keeps
+  the same search's targets (the same key and tree), and the others play the search's pick.
+  Their episodes are left out of train/return."""
+  from tpo_jax import rollout as rollout_lib
+  from tpo_jax import search as search_lib
+
+  c = _tpo_config(total_steps=16 * 16 * 2, mean_play_fraction=0.3)  # 16 envs: the first 4
+  assert np.asarray(train_step.mean_played(c, 16)).tolist() == [True] * 4 + [False] * 12
+  env = envs.load("point", c.episode_length)
+  nets = train_step.make_networks(c, env)
+  init_fn, _ = train_step.make_train_step(c, env, ("tpo",))
+  state = jax.jit(init_fn)(jax.random.PRNGKey(0))
+  search_fn = search_lib.make_search_fn(env, nets, c.search)
+  obs = state.env_state.obs
+  key = jax.random.PRNGKey(3)
+  mixed = train_step.search_actor(c, nets, search_fn, state)
+  plain = train_step.search_actor(
+    dataclasses.replace(c, mean_play_fraction=0.0), nets, search_fn, state
+  )
+  from tpo_jax import normalizer
+
+  nobs = normalizer.normalize(state.obs_stats, obs)
+  a_mixed, x_mixed = jax.jit(mixed)(key, nobs, state.env_state)
+  a_plain, x_plain = jax.jit(plain)(key, nobs, state.env_state)
+  mean = nets.policy(state.params, nobs)[0]
+  np.testing.assert_allclose(a_mixed[:4], mean[:4], rtol=1e-6)
+  np.testing.assert_array_equal(a_mixed[4:], a_plain[4:])
+  assert not np.allclose(a_plain[:4], mean[:4])
+  for name in ("mu", "sigma", "root_value"):
+    np.testing.assert_array_equal(x_mixed[name], x_plain[name], err_msg=name)
+  # A rollout long enough to finish episodes records only the 12 search-played envs' episodes.
+  c_long = dataclasses.replace(c, unroll_length=c.episode_length + 1)
+  _, episodes, _, _ = jax.jit(
+    lambda s: rollout_lib.rollout(
+      env,
+      train_step.search_actor(c_long, nets, search_fn, s),
+      lambda o: nets.value(s.params, o),
+      s.obs_stats,
+      s.env_state,
+      s.episodes,
+      key,
+      c_long.unroll_length,
+      ~train_step.mean_played(c_long, 16),
+    )
+  )(state)
+  assert int(episodes.num_finished) == 12
+
+
+def test_mean_play_fraction_must_leave_the_search_some_envs():
+  with pytest.raises(config_lib.ConfigError, match="mean_play_fraction"):
+    _tpo_config(mean_play_fraction=1.0)

@@ -92,6 +92,13 @@ class Config:
   replay_iterations: int = setting(
     0, "M, past TPO iterations replayed beside the current one", at_least(0)
   )
+  mean_play_fraction: float = setting(
+    0.0,
+    "share of each batch's envs that play the policy's mean instead of the search's pick; their"
+    " states are searched and fitted as the others' (the targets on the mean actor's own states),"
+    " and their episodes are left out of train/return (0: the search plays every env, the paper)",
+    within(0, 1, open_high=True),
+  )
   tpo_ppo_coef: float = setting(
     0.0,
     "weight of PPO's clipped surrogate on the search's played actions in the TPO phase"

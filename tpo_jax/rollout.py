@@ -65,20 +65,22 @@ def init_episode_stats(num_envs: int) -> EpisodeStats:
   )
 
 
-def _record_episodes(stats: EpisodeStats, reward, done) -> EpisodeStats:
-  """Adds one step's rewards; pushes finished episodes into the ring buffer."""
+def _record_episodes(stats: EpisodeStats, reward, done, scored=None) -> EpisodeStats:
+  """Adds one step's rewards; pushes finished episodes into the ring buffer (of the envs whose
+  `scored` [B] is true, when given: the others' episodes end unrecorded)."""
   ret = stats.running_return + reward
   length = stats.running_length + 1
   finished = done > 0
+  recorded = finished if scored is None else finished & scored
   # Slot of each finished episode in the ring; others get an out-of-range index and are dropped.
-  order = jnp.cumsum(finished.astype(jnp.int32)) - 1
-  slot = jnp.where(finished, (stats.num_finished + order) % RECENT_EPISODES, RECENT_EPISODES)
+  order = jnp.cumsum(recorded.astype(jnp.int32)) - 1
+  slot = jnp.where(recorded, (stats.num_finished + order) % RECENT_EPISODES, RECENT_EPISODES)
   return EpisodeStats(
     running_return=jnp.where(finished, 0.0, ret),
     running_length=jnp.where(finished, 0, length),
     recent_returns=stats.recent_returns.at[slot].set(ret, mode="drop"),
     recent_lengths=stats.recent_lengths.at[slot].set(length.astype(jnp.float32), mode="drop"),
-    num_finished=stats.num_finished + jnp.sum(finished.astype(jnp.int32)),
+    num_finished=stats.num_finished + jnp.sum(recorded.astype(jnp.int32)),
   )
 
 
@@ -117,6 +119,7 @@ def rollout(
   episodes: EpisodeStats,
   key: jax.Array,
   unroll_length: int,
+  scored: jax.Array | None = None,
 ) -> tuple[envs_lib.EnvState, EpisodeStats, Transition, dict]:
   """Plays `unroll_length` batched steps.
 
@@ -124,6 +127,7 @@ def rollout(
     act_fn: (key, normalised obs [B, O], env_state [B]) -> (action [B, A], extras).
     value_fn: normalised obs [..., O] -> value [...].
     env_state: [B] states to continue from.
+    scored: [B] bool, the envs whose finished episodes enter `episodes` (None: all of them).
   Returns: (env_state [B], episodes, transitions [T, B], metrics).
   """
   num_envs = env_state.obs.shape[0]
@@ -157,7 +161,7 @@ def rollout(
       extras=extras,
     )
     next_state = _where_done(done, reset_pool, stepped)
-    episodes = _record_episodes(episodes, reward, done)
+    episodes = _record_episodes(episodes, reward, done, scored)
     return (next_state, episodes, nonfinite + jnp.sum(~ok)), transition
 
   (env_state, episodes, nonfinite), transitions = jax.lax.scan(

@@ -20,12 +20,14 @@ def _number(x: float) -> str:
 
 @dataclasses.dataclass(frozen=True)
 class Rule:
-  """The valid values of one field: one of `choices`, or numbers in [low, high] (`open_low`:
-  low itself excluded; high None: unbounded). `text` is how messages and help name the range."""
+  """The valid values of one field: one of `choices`, or numbers in [low, high] (`open_low`,
+  `open_high`: that end itself excluded; high None: unbounded). `text` is how messages and help
+  name the range."""
 
   low: float | None = None
   high: float | None = None
   open_low: bool = False
+  open_high: bool = False
   choices: tuple[str, ...] = ()
   text: str = ""
 
@@ -40,15 +42,15 @@ class Rule:
       if self.open_low and self.low == 0:
         return "positive"
       return f"{'>' if self.open_low else '>='} {_number(self.low)}"
-    bracket = "(" if self.open_low else "["
-    return f"in {bracket}{_number(self.low)}, {_number(self.high)}]"
+    left, right = "(" if self.open_low else "[", ")" if self.open_high else "]"
+    return f"in {left}{_number(self.low)}, {_number(self.high)}{right}"
 
   def holds(self, value: Any) -> bool:
     if self.choices:
       return value in self.choices
     if self.low is not None and not (value > self.low or (value == self.low and not self.open_low)):
       return False
-    return self.high is None or value <= self.high
+    return self.high is None or value < self.high or (value == self.high and not self.open_high)
 
 
 def at_least(low: float, note: str = "") -> Rule:
@@ -60,8 +62,8 @@ def positive() -> Rule:
   return Rule(low=0, open_low=True)
 
 
-def within(low: float, high: float, open_low: bool = False) -> Rule:
-  return Rule(low=low, high=high, open_low=open_low)
+def within(low: float, high: float, open_low: bool = False, open_high: bool = False) -> Rule:
+  return Rule(low=low, high=high, open_low=open_low, open_high=open_high)
 
 
 def one_of(choices: tuple[str, ...]) -> Rule:

@@ -293,14 +293,25 @@ def sampling_actor(networks, params) -> rollout_lib.ActFn:
   return act
 
 
+def mean_played(config, num_envs: int) -> jax.Array:
+  """[B] bool: the envs that play the policy's mean in the TPO phase (`mean_play_fraction`), the
+  first floor(fraction * B) of the batch the rollout sees (per seed and device)."""
+  return jnp.arange(num_envs) < int(config.mean_play_fraction * num_envs)
+
+
 def search_actor(config, networks, search_fn, state: TrainState) -> rollout_lib.ActFn:
   """Phase 2's actor: the tree search from each env's state, at the running reward scale; the
-  extras carry Eq. (8)'s targets mu_TS and sigma_TS."""
+  extras carry Eq. (8)'s targets mu_TS and sigma_TS. The envs of `mean_played` play the policy's
+  mean action instead of the search's pick; their targets are the search's as everywhere."""
   params, obs_stats = state.params, state.obs_stats
   scale = normalizer.reward_scale(state.reward_stats) if config.normalize_rewards else 1.0
 
   def act(key_act, obs, env_state):
     out = search_fn(params, obs_stats, env_state, key_act, scale)
+    if config.mean_play_fraction > 0:
+      mean = networks.policy(params, obs)[0]
+      by_mean = mean_played(config, obs.shape[0])[:, None]
+      out = out.replace(action=jnp.where(by_mean, mean, out.action))
     chosen = jnp.take_along_axis(out.visits, out.action_index[:, None], axis=1)[:, 0]
     extras = {
       "mu": out.mean,
@@ -420,6 +431,7 @@ def tpo_iteration(config, env, networks, optimizer, search_fn, state: TrainState
     state.episodes,
     key_rollout,
     config.unroll_length,
+    ~mean_played(config, state.env_state.obs.shape[0]),  # train/return: the search's play only
   )
   replay = state.replay.push(tr)
   reward_stats = _update_reward_stats(config, state, tr)
