@@ -333,6 +333,7 @@ def test_mean_played_envs_play_the_policy_mean_and_keep_the_search_targets():
   """mean_play_fraction: the first floor(f * B) envs play the policy's mean; every env keeps
   the same search's targets (the same key and tree), and the others play the search's pick.
   Their episodes are left out of train/return."""
+  from tpo_jax import normalizer
   from tpo_jax import rollout as rollout_lib
   from tpo_jax import search as search_lib
 
@@ -349,8 +350,6 @@ def test_mean_played_envs_play_the_policy_mean_and_keep_the_search_targets():
   plain = train_step.search_actor(
     dataclasses.replace(c, mean_play_fraction=0.0), nets, search_fn, state
   )
-  from tpo_jax import normalizer
-
   nobs = normalizer.normalize(state.obs_stats, obs)
   a_mixed, x_mixed = jax.jit(mixed)(key, nobs, state.env_state)
   a_plain, x_plain = jax.jit(plain)(key, nobs, state.env_state)

@@ -308,8 +308,9 @@ def search_actor(config, networks, search_fn, state: TrainState) -> rollout_lib.
 
   def act(key_act, obs, env_state):
     out = search_fn(params, obs_stats, env_state, key_act, scale)
+    if config.mean_play_fraction > 0 or config.tpo_ppo_coef > 0:
+      mean, std = networks.policy(params, obs)
     if config.mean_play_fraction > 0:
-      mean = networks.policy(params, obs)[0]
       by_mean = mean_played(config, obs.shape[0])[:, None]
       out = out.replace(action=jnp.where(by_mean, mean, out.action))
     chosen = jnp.take_along_axis(out.visits, out.action_index[:, None], axis=1)[:, 0]
@@ -320,7 +321,6 @@ def search_actor(config, networks, search_fn, state: TrainState) -> rollout_lib.
       "chosen_visits": chosen.astype(jnp.float32),
     }
     if config.tpo_ppo_coef > 0:  # the PPO term's behaviour log-probability
-      mean, std = networks.policy(params, obs)
       extras["log_prob"] = networks_lib.gaussian_log_prob(mean, std, out.action)
     return out.action, extras
 
