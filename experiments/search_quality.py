@@ -18,6 +18,9 @@ candidates below all follow the same M noise sequences). It then asks what a dec
                   along the mean unit slope of a least-squares fit of the search's Q over the
                   children (Q as a local gradient). step/* is each target's distance
                   from the policy mean in its stds.
+  target/scatter  the std of mu_TS over the `repeats` searches of a root, in the policy's stds
+                  (the noise Eq. 8 fits); target/shift the distance of their mean from the
+                  policy's (the signal), the same units.
   q/rank_corr     Spearman correlation over the K children of the search's Q and Q^pi, mean over
                   roots (1 = the search ranks the children as the true values do).
   q/true_spread   std over the K children of Q^pi (the signal), mean over roots.
@@ -261,6 +264,11 @@ def score(
       jnp.std(q_mu_expected - q_policy_mean) / jnp.sqrt(played.shape[0])
     ),
     "step/mu_ts_expected": step(outs.mean.mean(0)),
+    # mu_TS's own scatter over the `repeats` searches of a root, and the shift of their mean,
+    # both in the policy's stds per action dimension (mean over roots and dimensions): what
+    # Eq. (8) fits as noise and as signal.
+    "target/scatter": float(jnp.mean(jnp.std(outs.mean, axis=0) / std)),
+    "target/shift": step(mu_bar),
     "step/played_expected": step(outs.action.mean(0)),
     "step/greedy_expected": step(greedy_bar.mean(0)),
     "step/slope_step": step(mean + 0.25 * std * unit.mean(0)),

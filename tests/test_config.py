@@ -46,6 +46,10 @@ def test_env_diff_and_overrides():
     (["--mode", "ppo", "--temperature", "-1"], "temperature must be >= 0"),
     (["--temperature_mode", "softmax", "--temperature", "0"], "temperature must be > 0"),
     (["--mode", "ppo", "--virtual_loss", "-5"], "virtual_loss must be >= 0"),
+    (
+      ["--target_baseline", "uniform", "--clip_targets", "true"],
+      "target_baseline needs the unclipped",
+    ),
     (["--max_grad_norm", "-1"], "max_grad_norm must be positive"),
     (["--clip_eps", "-0.2"], "clip_eps (PPO's epsilon) must be positive"),
     (["--value_coef", "-1"], "value_coef (c1) must be >= 0"),

@@ -614,3 +614,53 @@ def test_lookahead_handles_zero_size_state_leaves():
   got = search_lib.lookahead_value(policy, padded_step, value, 0.9, 2, padded, finite)
   np.testing.assert_allclose(got, want, rtol=1e-6)
   assert got.shape == (2, 3)
+
+
+@pytest.mark.parametrize("baseline", ["uniform", "priors"])
+def test_target_baseline_is_mu_ts_less_the_baseline_mean_plus_the_policy_mean(baseline):
+  """target_baseline: the same search, visits and sigma_TS; mu_TS less the children's mean under
+  the baseline's weights (1/K, or the root's priors with their Dirichlet noise), plus the policy's
+  mean at the root."""
+  config = REFERENCE_CONFIGS["all-edges-density-noise"]
+  roots = make_roots(5)
+  plain = run(config, roots)
+  centred = run(dataclasses.replace(config, target_baseline=baseline), roots)
+  for field in ("visits", "children_actions", "priors", "std", "action", "action_index"):
+    np.testing.assert_array_equal(getattr(plain, field), getattr(centred, field))
+  a = np.asarray(plain.children_actions)  # [B, K, A]
+  k = a.shape[1]
+  b = np.asarray(plain.priors) if baseline == "priors" else np.full(a.shape[:2], 1.0 / k)
+  policy_mean = THETA["gain"] * np.asarray(roots.obs)
+  expected = plain.mean - np.sum(b[..., None] * a, 1) + policy_mean
+  np.testing.assert_allclose(centred.mean, expected, rtol=1e-5, atol=1e-6)
+  assert np.abs(centred.mean - plain.mean).max() > 1e-3  # not vacuous
+
+
+def test_baselined_mean_keeps_the_target_and_drops_the_draws_scatter():
+  """tree.baselined_mean on many draws a_k = mu + sigma eps_k and weights spread over the children
+  as S = K = 16's visits are (the most visited child holds about a sixth), favouring those with
+  the larger first action (an improvement direction) through a softmax: its average over draws
+  is Eq. (3)'s (unbiased, with either baseline) and its scatter around that average smaller (by
+  more than half with 1/K, which these weights follow more closely than the priors); with weights
+  equal to the baseline's it is the policy's mean exactly."""
+  rng = np.random.default_rng(0)
+  n, k, a_dim = 20_000, 8, 2
+  mu = np.array([0.3, -0.2], np.float32)
+  eps = rng.standard_normal((n, k, a_dim)).astype(np.float32)
+  actions = mu + 0.5 * eps
+  w = np.exp(0.5 * eps[..., 0])
+  w = (w / w.sum(-1, keepdims=True)).astype(np.float32)
+  mu_ts = np.sum(w[..., None] * actions, 1)
+  uniform = np.full((n, k), 1.0 / k, np.float32)
+  density = np.exp(-0.5 * np.sum(eps**2, -1))
+  density = (density / density.sum(-1, keepdims=True)).astype(np.float32)
+  means = np.broadcast_to(mu, mu_ts.shape)
+  for b, most in ((uniform, 0.5), (density, 0.8)):
+    out = np.asarray(tree_lib.baselined_mean(mu_ts, actions, b, means))
+    se = np.sqrt(mu_ts.var(0) / n + out.var(0) / n)
+    np.testing.assert_array_less(np.abs(out.mean(0) - mu_ts.mean(0)), 4 * se)
+    assert np.all(out.var(0) < most * mu_ts.var(0))
+    exact = tree_lib.baselined_mean(np.sum(b[..., None] * actions, 1), actions, b, means)
+    np.testing.assert_allclose(exact, means, atol=1e-5)
+  assert mu_ts.mean(0)[0] - mu[0] > 0.1  # the weights carry a real improvement
+  assert np.mean(w.max(-1)) < 0.3

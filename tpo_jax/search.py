@@ -455,6 +455,13 @@ def search(
     priors = tree.children_priors[:, Tree.ROOT_INDEX]
     mean_weights = tree_lib.regularized_policy(q_puct, priors, visits, config.c_puct)
   mean, std = tree_lib.root_statistics(tree, config.sigma_target, clip, mean_weights)
+  actions = tree.children_actions[:, Tree.ROOT_INDEX]  # [B, K, A]
+  if config.target_baseline != "none":  # a control variate on mu_TS (tree.baselined_mean)
+    if config.target_baseline == "priors":
+      baseline_weights = tree.children_priors[:, Tree.ROOT_INDEX]
+    else:
+      baseline_weights = jnp.full(actions.shape[:-1], 1.0 / actions.shape[-2])
+    mean = tree_lib.baselined_mean(mean, actions, baseline_weights, policy_fn(root.obs)[0])
   if config.clip_mean:  # the box's edge, not past it: no return reaches a mean beyond it
     mean = jnp.clip(mean, -1.0, 1.0)
   if config.sigma_target == "policy":  # sigma_TS := the std of the policy that searched
@@ -463,7 +470,6 @@ def search(
     policy_std = policy_fn(root.obs)[1]
     step = config.sigma_step
     std = jnp.clip(std, (1.0 - step) * policy_std, (1.0 + step) * policy_std)
-  actions = tree.children_actions[:, Tree.ROOT_INDEX]  # [B, K, A]
   played = mean if config.play_target else _gather(actions, index)
   output = SearchOutput(
     action=played,

@@ -20,6 +20,7 @@ TEMPERATURE_MODES = ("threshold", "softmax", "greedy")
 Q_TRANSFORMS = ("none", "minmax")  # tree.Q_TRANSFORM_FNS implements each
 SIGMA_TARGETS = ("visits", "smoothed", "unbiased", "policy", "bounded")  # tree.root_statistics
 MEAN_TARGETS = ("visits", "regularized")  # Eq. (3)'s weights, or tree.regularized_policy
+TARGET_BASELINES = ("none", "uniform", "priors")  # tree.baselined_mean
 
 
 # The paper's literal reading (raw Q in PUCT, sigma_TS from the visits), for
@@ -96,6 +97,13 @@ class SearchConfig:
     " visits approximate, Grill et al. 2020; docs/fidelity.md)",
     one_of(MEAN_TARGETS),
   )
+  target_baseline: str = setting(
+    "none",
+    "a control variate on mu_TS: less the children's mean under these weights (uniform: 1/K;"
+    " priors: the root's, noise included), plus the policy's mean; unbiased, without the K"
+    " draws' own scatter (none: Eq. 3 as written; docs/fidelity.md)",
+    one_of(TARGET_BASELINES),
+  )
   mean_child: bool = setting(
     False, "child 0 of every node is the policy's mean action (the other K - 1 sampled)"
   )
@@ -124,6 +132,11 @@ class SearchConfig:
     s, p = self.num_simulations, self.parallel_simulations
     if s % p:
       raise SearchConfigError(f"parallel_simulations {p} must divide num_simulations {s}")
+    if self.target_baseline != "none" and self.clip_targets:
+      raise SearchConfigError(
+        "target_baseline needs the unclipped children (clip_targets: their clipped mean is not"
+        " centred on the policy's)"
+      )
     if self.temperature_mode == "softmax" and self.temperature <= 0:
       raise SearchConfigError(
         f"temperature must be > 0 with temperature_mode softmax, got {self.temperature}"

@@ -401,6 +401,27 @@ def set_edges(tree: Tree, node, action, reward, discount, value, done, apply) ->
   )
 
 
+def baselined_mean(
+  mu_ts: jax.Array, actions: jax.Array, baseline_weights: jax.Array, policy_mean: jax.Array
+) -> jax.Array:
+  """Eq. (3)'s target with a control variate: mu_TS - sum_k b_k a_k + mu.  [..., A]
+
+  The children a_k = mu + sigma eps_k are draws of the policy, so any weights b_k fixed before
+  their values are known (1/K, or priors that depend on the draws only through |eps_k|) give
+  E[sum_k b_k a_k] = mu: subtracting that sum and adding mu back leaves the target's expectation
+  where it was and removes the scatter of the K draws themselves, which Eq. (8) would otherwise
+  fit as if it were the search's signal. What is left is sum_k (w_k - b_k)(a_k - mu), the part of
+  the visits that departs from the baseline; with w = b it is mu itself.
+
+  mu_ts [..., A], actions [..., K, A], baseline_weights [..., K] (summing to 1), policy_mean
+  [..., A].
+  """
+  chex.assert_equal_shape([mu_ts, policy_mean])
+  chex.assert_equal_shape_prefix([actions, baseline_weights], baseline_weights.ndim)
+  baseline = jnp.sum(baseline_weights[..., None] * actions, axis=-2)
+  return mu_ts - baseline + policy_mean
+
+
 def regularized_policy(
   q: jax.Array, priors: jax.Array, visits: jax.Array, c_puct: float, iterations: int = 32
 ) -> jax.Array:
