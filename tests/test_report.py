@@ -39,12 +39,19 @@ def _seed_keys(key, values):
   return {key: float(np.mean(values)), **{f"{key}/seed{i}": v for i, v in enumerate(values)}}
 
 
-def _write_pair(root, env, seeds, finals):
+def _write_pair(root, env, seeds, finals, iterations=4, evals=None):
   """One vmapped pair run as sweep.py lays it out: <env>/base/seeds<a>_<b>/{run.json, ppo/, tpo/}
-  with metrics.jsonl rows per iteration and final_metrics.json (the last row, with its eval)."""
+  with metrics.jsonl rows per iteration and final_metrics.json (the last row, with its eval).
+  `evals` (iteration -> (PPO's, TPO's) per-seed eval/return) replaces the two evaluations at the
+  switch and the end."""
   config = config_lib.make(
     env,
-    overrides={"seed": seeds[0], "num_seeds": len(seeds), "total_steps": 4 * 2048, "num_evals": 2},
+    overrides={
+      "seed": seeds[0],
+      "num_seeds": len(seeds),
+      "total_steps": iterations * 2048,
+      "num_evals": 2 if evals is None else len(evals),
+    },
   )
   run_dir = os.path.join(root, env, "base", "seeds" + "_".join(map(str, seeds)))
   os.makedirs(run_dir)
@@ -69,9 +76,11 @@ def _write_pair(root, env, seeds, finals):
       scale = 1.0 + (n - it) * 0.1
       row = {"env_steps": it * config.horizon, "train/iteration": it, "train/phase_tpo": float(b)}
       row.update(_seed_keys("train/return", [v * scale for v in finals["train/return"][b]]))
-      if it in (switch, n):
+      if evals is None and it in (switch, n):
         row.update(_seed_keys("eval/return", [v * scale for v in finals["eval/return"][b]]))
         row["eval/episode_length"] = float(config.episode_length)
+      elif evals is not None and it in evals:
+        row.update(_seed_keys("eval/return", evals[it][b]))
       rows.append(row)
     _write_rows(os.path.join(branch, "metrics.jsonl"), rows)
     with open(os.path.join(branch, "final_metrics.json"), "w") as f:
@@ -201,6 +210,44 @@ def test_train_and_eval_columns_with_p_and_paired_win_rate(results_dir):
     ("all seeds", "eval/return"),
   ]
   assert numbers["aggregates"]["across_envs"][3]["paired"] == {"wins": 4, "ties": 1, "n": 6}
+
+
+def test_late_evaluations_average_the_last_three_after_the_switch(tmp_path):
+  """With an evaluation every iteration, the late metric is each branch's mean over its last
+  three evaluations; it can reverse a twin that one final snapshot decides (seed 0's TPO branch
+  ends at 5, below PPO's 14, after 30 and 32). A run whose third-last evaluation is the switch
+  (mountaincar, evaluated at 4, 7 and 8) has none, and its cells say so."""
+  root = str(tmp_path / "late_suite")
+  train = {"train/return": ([-200.0, -200.0], [-150.0, -150.0])}
+  pendulum = {  # 8 iterations, the switch after 4: the last three evaluations are 6, 7, 8
+    it: ([10.0 + it, 20.0], [25.0 + it, 25.0]) for it in range(1, 6)
+  }
+  pendulum.update({6: ([10.0, 20.0], [30.0, 25.0]), 7: ([12.0, 20.0], [32.0, 25.0])})
+  pendulum[8] = ([14.0, 20.0], [5.0, 25.0])
+  _write_pair(root, "pendulum", (0, 1), train, iterations=8, evals=pendulum)
+  mountaincar = {it: ([-0.02, -0.01], [-0.003, -0.001]) for it in (4, 7, 8)}
+  _write_pair(root, "mountaincar", (0, 1), train, iterations=8, evals=mountaincar)
+  with open(os.path.join(root, "sweep.json"), "w") as f:
+    json.dump({"name": "late_suite", "envs": ["pendulum", "mountaincar"]}, f)
+  results = {r.env + r.seed: r for r in report.load_results(root)}
+  assert results["pendulum0"].late_finals == pytest.approx({"ppo": 12.0, "tpo": 67.0 / 3})
+  assert results["pendulum1"].late_finals == pytest.approx({"ppo": 20.0, "tpo": 25.0})
+  assert results["pendulum0"].eval_finals == {"ppo": 14.0, "tpo": 5.0}
+  assert results["mountaincar0"].late_finals == {}
+  report.write_report(root)
+  head, rows = _rows(_table(root), "| Env | Seed set | Seeds |")
+  assert head[-4:] == [
+    "eval/return, last 3 evaluations, PPO IQM [95% CI]",
+    "eval/return, last 3 evaluations, TPO IQM [95% CI]",
+    "eval, last 3: P(TPO > PPO) [95% CI]",
+    "eval, last 3: TPO > own PPO twin",
+  ]
+  by_env = {r[0]: dict(zip(head, r, strict=True)) for r in rows}
+  assert by_env["pendulum"]["eval: TPO > own PPO twin"] == "1/2"
+  assert by_env["pendulum"]["eval, last 3: TPO > own PPO twin"] == "2/2"
+  assert by_env["pendulum"]["eval, last 3: P(TPO > PPO) [95% CI]"].startswith("1.00 [")
+  assert by_env["mountaincar"]["eval, last 3: TPO > own PPO twin"] == "–"
+  assert by_env["mountaincar"]["eval/return, last 3 evaluations, TPO IQM [95% CI]"] == "–"
 
 
 def test_footer_names_each_envs_batch(results_dir):

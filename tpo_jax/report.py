@@ -47,7 +47,13 @@ RETURN_KEY = "train/return"
 # The deterministic policy (its mean action) on the evaluation episodes, the same key for both
 # branches: the policy's own return, where TPO's train/return is played by the search.
 EVAL_KEY = "eval/return"
-METRICS = (RETURN_KEY, EVAL_KEY)
+# The same policy's return averaged over the branch's last LATE_EVALS evaluations, all after the
+# switch: a deterministic policy's return moves by tens between evaluations a few iterations
+# apart (the swing-up: docs/fidelity.md), in both branches, and one final snapshot of it decides
+# a seed's comparison. Reported where the runs evaluated often enough (num_evals).
+LATE_KEY = "eval/return_late"
+LATE_EVALS = 3
+METRICS = (RETURN_KEY, EVAL_KEY, LATE_KEY)
 ALGOS = ("ppo", "tpo")
 # Axis names as the paper writes them, for legends.
 SYMBOLS = {"switch_ratio": "ρ", "num_actions": "K", "num_simulations": "S"}
@@ -96,13 +102,15 @@ class Result:
   finals: dict  # algo -> final train/return, for finished branches only
   # algo -> final eval/return (final_metrics.json's evaluation), finished branches only
   eval_finals: dict = dataclasses.field(default_factory=dict)
+  # algo -> mean eval/return of the last LATE_EVALS evaluations, where all are after the switch
+  late_finals: dict = dataclasses.field(default_factory=dict)
   # The seeds trained together in this run's program (a vmapped `seeds0_1_2_3_4` folder); ()
   # for a one-seed run: every one-seed run of a grid point is one seed set.
   seed_set: tuple = ()
 
   def final(self, metric: str) -> dict:
-    """algo -> the final value of `metric` (RETURN_KEY or EVAL_KEY)."""
-    return self.finals if metric == RETURN_KEY else self.eval_finals
+    """algo -> the final value of `metric` (one of METRICS)."""
+    return {RETURN_KEY: self.finals, EVAL_KEY: self.eval_finals, LATE_KEY: self.late_finals}[metric]
 
   @property
   def switch_steps(self) -> int:
@@ -131,6 +139,17 @@ def _final(path: str, key: str) -> float | None:
   with open(path) as f:
     value = json.load(f).get(key)
   return None if value is None or not math.isfinite(value) else float(value)
+
+
+def _late(rows: list[dict], key: str, after: int) -> float | None:
+  """The mean of `key` over the last LATE_EVALS rows that have it, if all are past env step
+  `after` (the switch) and finite; else None."""
+  evals = [(r["env_steps"], r[key]) for r in rows if r.get(key) is not None]
+  last = evals[-LATE_EVALS:]
+  if len(last) < LATE_EVALS or last[0][0] <= after:
+    return None
+  values = [float(v) for _, v in last]
+  return float(np.mean(values)) if all(map(math.isfinite, values)) else None
 
 
 def _config(saved: dict) -> config_lib.Config:
@@ -185,6 +204,7 @@ def load_results(results_dir: str) -> list[Result]:
       finals = {a: _final(os.path.join(d, run_dir_lib.FINAL), key) for a, d in done}
       eval_key = EVAL_KEY + key[len(RETURN_KEY) :]  # eval/return or eval/return/seed<i>
       evals = {a: _final(os.path.join(d, run_dir_lib.FINAL), eval_key) for a, d in done}
+      late = {a: _late(sources[a][0], eval_key, switch) for a, _ in done}
       results.append(
         Result(
           env=record["env"],
@@ -197,6 +217,7 @@ def load_results(results_dir: str) -> list[Result]:
           curves=curves,
           finals={a: v for a, v in finals.items() if v is not None},
           eval_finals={a: v for a, v in evals.items() if v is not None},
+          late_finals={a: v for a, v in late.items() if v is not None},
           seed_set=tuple(seeds) if len(seeds) > 1 else (),
         )
       )
@@ -477,7 +498,10 @@ TPO_TRAIN = "TPO (played by the search)"
 METRIC_NAMES = {
   RETURN_KEY: "train/return (TPO: played by the search)",
   EVAL_KEY: "eval/return (policy mean, both)",
+  LATE_KEY: f"eval/return, last {LATE_EVALS} evaluations (policy mean, both)",
 }
+# What a metric's P and twin columns are prefixed with.
+SHORT = {RETURN_KEY: "train", EVAL_KEY: "eval", LATE_KEY: f"eval, last {LATE_EVALS}"}
 
 
 def table3(results: list[Result], envs: list[str]) -> tuple[list[str], list[dict]]:
@@ -547,6 +571,8 @@ COLUMNS = {
   (RETURN_KEY, "tpo"): f"train/return {TPO_TRAIN} IQM [95% CI]",
   (EVAL_KEY, "ppo"): "eval/return PPO IQM [95% CI] (policy mean)",
   (EVAL_KEY, "tpo"): "eval/return TPO IQM [95% CI] (policy mean)",
+  (LATE_KEY, "ppo"): f"eval/return, last {LATE_EVALS} evaluations, PPO IQM [95% CI]",
+  (LATE_KEY, "tpo"): f"eval/return, last {LATE_EVALS} evaluations, TPO IQM [95% CI]",
 }
 
 
@@ -575,7 +601,7 @@ def _per_env(results, envs, algos, metrics) -> tuple[list[str], list[dict]]:
   head = ["Env"] + ([] if one else ["Run"]) + ["Seed set", "Seeds"]
   for m in metrics:
     head += [COLUMNS[m, a] for a in algos]
-    short = m.split("/")[0]
+    short = SHORT[m]
     head += [f"{short}: P(TPO > PPO) [95% CI]", f"{short}: TPO > own PPO twin"] * (len(algos) == 2)
   lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
   entries = []
@@ -716,6 +742,7 @@ def write_report(results_dir: str) -> list[str]:
   both = all(any(a in r.finals for r in results) for a in ALGOS)
   has_tpo = any("tpo" in r.finals for r in results)
   has_eval = EVAL_KEY in _metrics(results)
+  has_late = LATE_KEY in _metrics(results)
   doc = [
     f"# {name}: final return (Table 3 layout)",
     "",
@@ -748,6 +775,13 @@ def write_report(results_dir: str) -> list[str]:
     + (
       f" `{RETURN_KEY}`: as above (TPO's played by the search)."
       + (f" `{EVAL_KEY}`: the final evaluation of the deterministic policy." if has_eval else "")
+      + (
+        f" `{EVAL_KEY}`, last {LATE_EVALS} evaluations: the same policy's return averaged over"
+        f" the branch's last {LATE_EVALS} evaluations (all after the switch), which moves less"
+        " between neighbouring iterations than one snapshot does."
+        if has_late
+        else ""
+      )
       if has_tpo
       else ""
     )
