@@ -39,11 +39,11 @@ def _seed_keys(key, values):
   return {key: float(np.mean(values)), **{f"{key}/seed{i}": v for i, v in enumerate(values)}}
 
 
-def _write_pair(root, env, seeds, finals, iterations=4, evals=None):
+def _write_pair(root, env, seeds, finals, iterations=4, evals=None, averaged=None):
   """One vmapped pair run as sweep.py lays it out: <env>/base/seeds<a>_<b>/{run.json, ppo/, tpo/}
   with metrics.jsonl rows per iteration and final_metrics.json (the last row, with its eval).
   `evals` (iteration -> (PPO's, TPO's) per-seed eval/return) replaces the two evaluations at the
-  switch and the end."""
+  switch and the end. `averaged` (PPO's, TPO's) per-seed final eval_avg/return, where given."""
   config = config_lib.make(
     env,
     overrides={
@@ -82,6 +82,8 @@ def _write_pair(root, env, seeds, finals, iterations=4, evals=None):
       elif evals is not None and it in evals:
         row.update(_seed_keys("eval/return", evals[it][b]))
       rows.append(row)
+    if averaged is not None:
+      rows[-1].update(_seed_keys("eval_avg/return", averaged[b]))
     _write_rows(os.path.join(branch, "metrics.jsonl"), rows)
     with open(os.path.join(branch, "final_metrics.json"), "w") as f:
       json.dump(rows[-1], f)
@@ -259,3 +261,35 @@ def test_footer_names_each_envs_batch(results_dir):
   results = report.load_results(results_dir)
   one_env = report._footer([r for r in results if r.env == "pendulum"])
   assert "batch 128 envs x 16 steps" in one_env and "per env" not in one_env
+
+
+def test_the_averaged_policy_has_its_own_columns_where_a_run_kept_one(tmp_path):
+  """`policy_average`'s final evaluation (eval_avg/return) is compared as eval/return is, and a
+  run that kept no average has none (its cells say so)."""
+  root = str(tmp_path / "avg_suite")
+  train = {"train/return": ([-200.0, -200.0], [-150.0, -150.0])}
+  evals = {"eval/return": ([-150.0, -140.0], [-145.0, -150.0])}
+  _write_pair(
+    root, "pendulum", (0, 1), {**train, **evals}, averaged=([-160.0, -150.0], [-140, -145])
+  )
+  _write_pair(root, "mountaincar", (0, 1), {**train, **evals})
+  with open(os.path.join(root, "sweep.json"), "w") as f:
+    json.dump({"name": "avg_suite", "envs": ["pendulum", "mountaincar"]}, f)
+  results = {r.env + r.seed: r for r in report.load_results(root)}
+  assert results["pendulum0"].avg_finals == {"ppo": -160.0, "tpo": -140.0}
+  assert results["mountaincar0"].avg_finals == {}
+  report.write_report(root)
+  table = _table(root)
+  assert "moving average (`policy_average`)" in table
+  head, rows = _rows(table, "| Env | Seed set | Seeds |")
+  assert head[-4:] == [
+    "eval_avg/return PPO IQM [95% CI] (averaged parameters)",
+    "eval_avg/return TPO IQM [95% CI] (averaged parameters)",
+    "eval_avg: P(TPO > PPO) [95% CI]",
+    "eval_avg: TPO > own PPO twin",
+  ]
+  by_env = {r[0]: dict(zip(head, r, strict=True)) for r in rows}
+  assert by_env["pendulum"]["eval: TPO > own PPO twin"] == "1/2"
+  assert by_env["pendulum"]["eval_avg: TPO > own PPO twin"] == "2/2"
+  assert by_env["pendulum"]["eval_avg: P(TPO > PPO) [95% CI]"].startswith("1.00 [")
+  assert by_env["mountaincar"]["eval_avg: TPO > own PPO twin"] == "–"

@@ -53,10 +53,15 @@ class Agent:
     return normalizer.reward_scale(self.reward_stats)
 
 
-def _load_fields(raw: dict, meta: dict, where: str):
+def _load_fields(raw: dict, meta: dict, where: str, averaged: bool = False):
+  if averaged and raw.get("average") is None:
+    raise CheckpointError(
+      f"checkpoint {where} keeps no parameter average (it was trained with policy_average 0)"
+    )
   try:
     sizes = int(meta["observation_size"]), int(meta["action_size"])
-    params = networks_lib.Params(policy=raw["params"]["policy"], value=raw["params"]["value"])
+    saved_params = raw["average" if averaged else "params"]
+    params = networks_lib.Params(policy=saved_params["policy"], value=saved_params["value"])
     obs_stats = normalizer.RunningStats(**raw["obs_stats"])
     saved = raw["reward_stats"]
     reward_stats = normalizer.RewardStats(
@@ -69,20 +74,26 @@ def _load_fields(raw: dict, meta: dict, where: str):
   return sizes, params, obs_stats, reward_stats
 
 
-def load_agent(path: str, meta: dict | None = None, seed_index: int = 0) -> Agent:
+def load_agent(
+  path: str, meta: dict | None = None, seed_index: int = 0, averaged: bool = False
+) -> Agent:
   """Rebuilds config, networks, parameters and normalisers from a run, checkpoints or step folder.
 
   The one checkpoint -> agent loader (`load_policy` and the evaluate CLI). The step is verified
   once (`checkpoint.read_meta`), or not again when `meta` is what that returned for `path`.
   Raises CheckpointError (one line) for anything unusable: missing, incomplete, corrupt, or not
   holding a policy of the sizes its config names. A vmapped-seeds run gives its seed number
-  `seed_index` (0: the first, config.seed).
+  `seed_index` (0: the first, config.seed). `averaged`: the parameters' moving average instead of
+  the parameters (a run trained with `policy_average` > 0; CheckpointError for one without).
   """
-  return load_agents(path, meta, seed_indices=(seed_index,))[0]
+  return load_agents(path, meta, seed_indices=(seed_index,), averaged=averaged)[0]
 
 
 def load_agents(
-  path: str, meta: dict | None = None, seed_indices: Sequence[int] | None = None
+  path: str,
+  meta: dict | None = None,
+  seed_indices: Sequence[int] | None = None,
+  averaged: bool = False,
 ) -> list[Agent]:
   """`load_agent` for several seeds of a vmapped-seeds run (default: all of them, in order), the
   checkpoint read once."""
@@ -98,7 +109,7 @@ def load_agents(
     raise CheckpointError(f"checkpoint {where} holds no config") from None
   except config_lib.ConfigError as e:
     raise CheckpointError(f"checkpoint {where} has an unusable config: {e}") from None
-  sizes, params, obs_stats, reward_stats = _load_fields(raw, meta, where)
+  sizes, params, obs_stats, reward_stats = _load_fields(raw, meta, where, averaged)
   networks = networks_lib.make_networks(*sizes, config.hidden_sizes, config.init_std)
   shapes = lambda tree: sorted(
     (jax.tree_util.keystr(k), np.shape(x)) for k, x in jax.tree_util.tree_leaves_with_path(tree)

@@ -110,6 +110,12 @@ class Config:
     "GAE lambda of the TPO phase's PPO term (1: real returns, no critic at the played child)",
     within(0, 1),
   )
+  policy_average: float = setting(
+    0.0,
+    "decay per iteration of a moving average of the parameters, kept beside them and evaluated"
+    " as eval_avg/* next to eval/*; training never reads it (0: none kept)",
+    within(0, 1, open_high=True),
+  )
   # Tree search (Table 2; docs/search.md), discount and sigma_TS included.
   search: SearchConfig = SearchConfig()
   # Devices (tpo_jax/parallel.py).

@@ -12,7 +12,8 @@ Two actors, each on the same N fresh episodes (one full episode per env, no auto
 
 Everything comes from the checkpoint folder alone: the saved config (env, sizes, search
 settings), the policy and value parameters, and the observation normaliser. A run of vmapped
-seeds is evaluated on its first seed, as `agent.load_policy` does.
+seeds is evaluated on its first seed, as `agent.load_policy` does. --averaged plays the
+parameters' moving average instead, where the run kept one (`policy_average`).
 
 Outputs: a table on stdout, and the same numbers (plus every episode's return and length) as JSON
 (--out, default <run>/eval-<step>.json, or eval-<step>-2.json and so on when that exists:
@@ -185,6 +186,11 @@ def build_parser() -> argparse.ArgumentParser:
     "--batch_size", type=_positive, default=None, help="episodes run in parallel (default: all)"
   )
   p.add_argument("--seed", type=int, default=0, help="initial states (default 0)")
+  p.add_argument(
+    "--averaged",
+    action="store_true",
+    help="play the parameters' moving average (a run trained with --policy_average > 0)",
+  )
   cli.add_search_flags(p, TEST_TIME_SEARCH, "the saved config's; at test time as shown")
   return p
 
@@ -305,7 +311,8 @@ def _select_gl_backend(args: argparse.Namespace, failed: list[str]) -> None:
 def _load_agent_and_env(request: _Request) -> tuple[Agent, Any, int]:
   """The saved agent, its env at the episode length asked for (or the saved one) checked against
   the agent's sizes, and that length; raises ConfigError or CheckpointError (exit code 2)."""
-  agent = load_agent(os.path.join(request.directory, str(request.step)), request.meta)
+  where = os.path.join(request.directory, str(request.step))
+  agent = load_agent(where, request.meta, averaged=request.args.averaged)
   cli.silence_import_noise(import_mujoco=agent.config.env in envs.MJX_ENVS)
   episode_length = request.args.episode_length or agent.config.episode_length
   c = agent.config
@@ -352,6 +359,7 @@ def _report_header(
     "episodes": args.episodes,
     "episode_length": episode_length,
     "seed": args.seed,
+    "averaged": args.averaged,
     "batch_size": batch_size,
     "device": str(jax.devices()[0].platform),
   }

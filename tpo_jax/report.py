@@ -53,7 +53,10 @@ EVAL_KEY = "eval/return"
 # a seed's comparison. Reported where the runs evaluated often enough (num_evals).
 LATE_KEY = "eval/return_late"
 LATE_EVALS = 3
-METRICS = (RETURN_KEY, EVAL_KEY, LATE_KEY)
+# The moving average of the policy's parameters (`policy_average`), final evaluation: the policy
+# a user deploys from a run that kept one, steadier than one snapshot of the trained parameters.
+AVG_KEY = "eval_avg/return"
+METRICS = (RETURN_KEY, EVAL_KEY, LATE_KEY, AVG_KEY)
 ALGOS = ("ppo", "tpo")
 # Axis names as the paper writes them, for legends.
 SYMBOLS = {"switch_ratio": "ρ", "num_actions": "K", "num_simulations": "S"}
@@ -104,13 +107,20 @@ class Result:
   eval_finals: dict = dataclasses.field(default_factory=dict)
   # algo -> mean eval/return of the last LATE_EVALS evaluations, where all are after the switch
   late_finals: dict = dataclasses.field(default_factory=dict)
+  # algo -> final eval_avg/return (the parameters' moving average), where the run kept one
+  avg_finals: dict = dataclasses.field(default_factory=dict)
   # The seeds trained together in this run's program (a vmapped `seeds0_1_2_3_4` folder); ()
   # for a one-seed run: every one-seed run of a grid point is one seed set.
   seed_set: tuple = ()
 
   def final(self, metric: str) -> dict:
     """algo -> the final value of `metric` (one of METRICS)."""
-    return {RETURN_KEY: self.finals, EVAL_KEY: self.eval_finals, LATE_KEY: self.late_finals}[metric]
+    return {
+      RETURN_KEY: self.finals,
+      EVAL_KEY: self.eval_finals,
+      LATE_KEY: self.late_finals,
+      AVG_KEY: self.avg_finals,
+    }[metric]
 
   @property
   def switch_steps(self) -> int:
@@ -205,6 +215,8 @@ def load_results(results_dir: str) -> list[Result]:
       eval_key = EVAL_KEY + key[len(RETURN_KEY) :]  # eval/return or eval/return/seed<i>
       evals = {a: _final(os.path.join(d, run_dir_lib.FINAL), eval_key) for a, d in done}
       late = {a: _late(sources[a][0], eval_key, switch) for a, _ in done}
+      avg_key = AVG_KEY + key[len(RETURN_KEY) :]
+      averaged = {a: _final(os.path.join(d, run_dir_lib.FINAL), avg_key) for a, d in done}
       results.append(
         Result(
           env=record["env"],
@@ -218,6 +230,7 @@ def load_results(results_dir: str) -> list[Result]:
           finals={a: v for a, v in finals.items() if v is not None},
           eval_finals={a: v for a, v in evals.items() if v is not None},
           late_finals={a: v for a, v in late.items() if v is not None},
+          avg_finals={a: v for a, v in averaged.items() if v is not None},
           seed_set=tuple(seeds) if len(seeds) > 1 else (),
         )
       )
@@ -499,9 +512,15 @@ METRIC_NAMES = {
   RETURN_KEY: "train/return (TPO: played by the search)",
   EVAL_KEY: "eval/return (policy mean, both)",
   LATE_KEY: f"eval/return, last {LATE_EVALS} evaluations (policy mean, both)",
+  AVG_KEY: "eval_avg/return (averaged parameters' policy mean, both)",
 }
 # What a metric's P and twin columns are prefixed with.
-SHORT = {RETURN_KEY: "train", EVAL_KEY: "eval", LATE_KEY: f"eval, last {LATE_EVALS}"}
+SHORT = {
+  RETURN_KEY: "train",
+  EVAL_KEY: "eval",
+  LATE_KEY: f"eval, last {LATE_EVALS}",
+  AVG_KEY: "eval_avg",
+}
 
 
 def table3(results: list[Result], envs: list[str]) -> tuple[list[str], list[dict]]:
@@ -573,6 +592,8 @@ COLUMNS = {
   (EVAL_KEY, "tpo"): "eval/return TPO IQM [95% CI] (policy mean)",
   (LATE_KEY, "ppo"): f"eval/return, last {LATE_EVALS} evaluations, PPO IQM [95% CI]",
   (LATE_KEY, "tpo"): f"eval/return, last {LATE_EVALS} evaluations, TPO IQM [95% CI]",
+  (AVG_KEY, "ppo"): "eval_avg/return PPO IQM [95% CI] (averaged parameters)",
+  (AVG_KEY, "tpo"): "eval_avg/return TPO IQM [95% CI] (averaged parameters)",
 }
 
 
@@ -743,6 +764,7 @@ def write_report(results_dir: str) -> list[str]:
   has_tpo = any("tpo" in r.finals for r in results)
   has_eval = EVAL_KEY in _metrics(results)
   has_late = LATE_KEY in _metrics(results)
+  has_avg = AVG_KEY in _metrics(results)
   doc = [
     f"# {name}: final return (Table 3 layout)",
     "",
@@ -780,6 +802,12 @@ def write_report(results_dir: str) -> list[str]:
         f" the branch's last {LATE_EVALS} evaluations (all after the switch), which moves less"
         " between neighbouring iterations than one snapshot does."
         if has_late
+        else ""
+      )
+      + (
+        f" `{AVG_KEY}`: the final evaluation of the deterministic policy of the parameters'"
+        " moving average (`policy_average`), on the same episodes; training never reads it."
+        if has_avg
         else ""
       )
       if has_tpo

@@ -270,7 +270,7 @@ def _host_row(metrics: dict, seeds: int) -> dict:
   """Host floats: the mean over seeds, and with several seeds each seed's returns too."""
   row = {k: float(np.mean(v)) for k, v in metrics.items()}
   if seeds > 1:
-    for k in ("train/return", "eval/return"):
+    for k in ("train/return", "eval/return", "eval_avg/return"):
       if k in metrics:
         row.update({f"{k}/seed{i}": float(v) for i, v in enumerate(np.ravel(metrics[k]))})
   return row
@@ -502,6 +502,11 @@ def tpo_eta_note(seconds: float, left: int, config: config_lib.Config) -> str:
   return note
 
 
+# The moving average's evaluation (`policy_average`): eval/return of the averaged parameters is
+# logged as eval_avg/return.
+AVERAGE_PREFIX = "eval_avg/"
+
+
 def _make_evaluator(config: config_lib.Config, env):
   """evaluate(state) -> metrics of the deterministic policy; compiled on first use."""
   from tpo_jax import agent as agent_lib
@@ -522,7 +527,11 @@ def _make_evaluator(config: config_lib.Config, env):
     # run, so two policies are compared on the same start states (docs/fidelity.md).
     key = jax.random.PRNGKey(config.eval_seed)
     key = jnp.broadcast_to(key, (seeds, *key.shape)) if seeds > 1 else key
-    return fn(state.params, state.obs_stats, key)
+    metrics = fn(state.params, state.obs_stats, key)
+    if state.average is not None:  # the parameters' moving average, on the same episodes
+      averaged = fn(state.average, state.obs_stats, key)
+      metrics.update({AVERAGE_PREFIX + k[len("eval/") :]: v for k, v in averaged.items()})
+    return metrics
 
   return evaluate
 
@@ -560,9 +569,17 @@ def _build(
     # orbax reads each array straight onto this mesh's sharding (the target's), whatever the
     # device count of the run that saved it; device_put also places the zero-size leaves.
     target = state if saved == want else resized(state, saved)  # the fresh buffer is empty
+    # The parameters' moving average is read where the checkpoint holds one; a run that keeps
+    # one but starts from a checkpoint without (every PPO one saved before the option) starts it
+    # at the restored parameters.
+    has_average = meta["config"].get("policy_average", 0.0) > 0
+    target = target.replace(average=target.params if has_average else None)
     state, _ = checkpoint_lib.restore(source, target, expected, meta)
     if saved != want:
       state = resized(state, want)
+    keep = config.policy_average > 0
+    average = state.average if state.average is not None else state.params
+    state = state.replace(average=average if keep else None)
     state = jax.device_put(state, shardings)
   return state, step_fn
 

@@ -110,6 +110,14 @@ class TrainState:
   key: jax.Array
   iteration: jax.Array  # [] int32 iterations done
   env_steps: jax.Array  # [] int32 env steps taken (real steps; the search's are not counted)
+  # The parameters' moving average (`policy_average` > 0; None otherwise, so a checkpoint saved
+  # without it keeps its structure): evaluated beside `params`, never trained or read by training.
+  average: networks_lib.Params | None = None
+
+
+def update_average(decay: float, average: networks_lib.Params, params: networks_lib.Params):
+  """One iteration's step of the moving average: decay * average + (1 - decay) * params."""
+  return jax.tree.map(lambda a, p: decay * a + (1.0 - decay) * p, average, params)
 
 
 def make_optimizer(
@@ -497,6 +505,7 @@ def make_train_step(
       key=key_state,
       iteration=jnp.zeros((), jnp.int32),
       env_steps=jnp.zeros((), jnp.int32),
+      average=params if config.policy_average > 0 else None,
     )
 
   if set(phases) - {"ppo", "tpo"} or not phases:
@@ -533,6 +542,8 @@ def make_train_step(
         state,
       )
     metrics["train/phase_tpo"] = jnp.asarray(use_search, jnp.float32)
+    if config.policy_average > 0:  # after the update, outside both branches: training's inputs
+      new = new.replace(average=update_average(config.policy_average, new.average, new.params))
     return new, metrics
 
   return init_fn, train_step
