@@ -456,18 +456,19 @@ def search(
     mean_weights = tree_lib.regularized_policy(q_puct, priors, visits, config.c_puct)
   mean, std = tree_lib.root_statistics(tree, config.sigma_target, clip, mean_weights)
   actions = tree.children_actions[:, Tree.ROOT_INDEX]  # [B, K, A]
+  # The searching policy at the root (XLA drops it where no option below reads it).
+  policy_mean, policy_std = policy_fn(root.obs)  # [B, A] each
   if config.target_baseline != "none":  # a control variate on mu_TS (tree.baselined_mean)
     if config.target_baseline == "priors":
       baseline_weights = tree.children_priors[:, Tree.ROOT_INDEX]
     else:
       baseline_weights = jnp.full(actions.shape[:-1], 1.0 / actions.shape[-2])
-    mean = tree_lib.baselined_mean(mean, actions, baseline_weights, policy_fn(root.obs)[0])
+    mean = tree_lib.baselined_mean(mean, actions, baseline_weights, policy_mean)
   if config.clip_mean:  # the box's edge, not past it: no return reaches a mean beyond it
     mean = jnp.clip(mean, -1.0, 1.0)
   if config.sigma_target == "policy":  # sigma_TS := the std of the policy that searched
-    std = policy_fn(root.obs)[1]
+    std = policy_std
   elif config.sigma_target == "bounded":  # the visits' spread, a bounded step from that std
-    policy_std = policy_fn(root.obs)[1]
     step = config.sigma_step
     std = jnp.clip(std, (1.0 - step) * policy_std, (1.0 + step) * policy_std)
   played = mean if config.play_target else _gather(actions, index)
