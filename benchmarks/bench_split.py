@@ -124,7 +124,7 @@ def _programs(config: config_lib.Config, env: envs.Env):
   def updater(loss_fn, optimizer):
     """(state, data) -> params after the iteration's SGD on `data`."""
     return lambda state, data: ts.sgd(
-      config, loss_fn, optimizer, state.params, state.opt_state, data, state.key
+      config, loss_fn, optimizer, state.params, state.opt_state, data, state.key, state.iteration
     )[0]
 
   def tpo_batch(state):

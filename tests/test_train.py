@@ -380,3 +380,25 @@ def test_mean_played_envs_play_the_policy_mean_and_keep_the_search_targets():
 def test_mean_play_fraction_must_leave_the_search_some_envs():
   with pytest.raises(config_lib.ConfigError, match="mean_play_fraction"):
     _tpo_config(mean_play_fraction=1.0)
+
+
+def test_annealed_learning_rate_scales_each_step_and_is_off_by_default():
+  """anneal_learning_rate: iteration i's Adam steps are (1 - i / N) of the constant schedule's
+  from the same state (Adam's moments do not depend on the step size); off, bit for bit the
+  constant one."""
+  c = _point_config(total_steps=16 * 16 * 4)
+  annealed = dataclasses.replace(c, anneal_learning_rate=True)
+  env = envs.load("point", c.episode_length)
+  state = jax.jit(train_step.make_train_step(c, env, ("ppo",))[0])(jax.random.PRNGKey(0))
+  state = state.replace(iteration=jnp.asarray(3, jnp.int32))  # the last of N = 4: factor 1/4
+  assert train_step.step_scale(c, state.iteration) is None
+  assert float(train_step.step_scale(annealed, state.iteration)) == 0.25
+  # One epoch of one minibatch: the update is exactly the scale times Adam's.
+  one = dataclasses.replace(annealed, num_epochs=1, minibatch_size=16 * 16)
+  plain = dataclasses.replace(one, anneal_learning_rate=False)
+  moved = {}
+  for x in (one, plain):
+    new, _ = jax.jit(train_step.make_train_step(x, env, ("ppo",))[1])(state, jnp.asarray(False))
+    moved[x.anneal_learning_rate] = jax.tree.map(lambda a, b: a - b, new.params, state.params)
+  for a, b in zip(jax.tree.leaves(moved[True]), jax.tree.leaves(moved[False]), strict=True):
+    np.testing.assert_allclose(a, 0.25 * b, atol=1e-7)  # float32 params minus params

@@ -62,6 +62,11 @@ class Config:
     128, "transitions per SGD step; must divide the horizon T", positive()
   )
   learning_rate: float = setting(3e-4, "Adam step size", positive())
+  anneal_learning_rate: bool = setting(
+    False,
+    "both phases' Adam steps fall linearly with the run's iteration, from their value at the"
+    " first to 1/N of it at the last (CleanRL's anneal_lr; off: constant, the paper's)",
+  )
   max_grad_norm: float = setting(0.5, "global gradient-norm clip", positive())
   clip_eps: float = setting(0.2, "PPO's ratio clip epsilon", positive(), "PPO's epsilon")
   gae_lambda: float = setting(0.95, "GAE lambda", within(0, 1))

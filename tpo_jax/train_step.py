@@ -141,8 +141,12 @@ def _global_norm(tree) -> jax.Array:
   return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(tree)))
 
 
-def _sgd(loss_fn, optimizer, params, opt_state, data, key, num_epochs, minibatch_size):
-  """num_epochs passes over `data` in shuffled minibatches of minibatch_size samples.
+def _sgd(
+  loss_fn, optimizer, params, opt_state, data, key, num_epochs, minibatch_size, step_scale=None
+):
+  """num_epochs passes over `data` in shuffled minibatches of minibatch_size samples; each of
+  the optimizer's updates times `step_scale` ([]) where given (a learning-rate schedule that
+  leaves the optimizer's state as it is).
 
   `data` keeps the env axis: leaves [N, B, ...], N samples of each of B envs. Minibatches are
   dealt per env, so that with the env batch split over devices (parallel.py) no sample ever
@@ -171,6 +175,8 @@ def _sgd(loss_fn, optimizer, params, opt_state, data, key, num_epochs, minibatch
     grads, metrics = jax.grad(loss_fn, has_aux=True)(params, minibatch)
     metrics["sgd/grad_norm"] = _global_norm(grads)
     updates, opt_state = optimizer.update(grads, opt_state, params)
+    if step_scale is not None:
+      updates = jax.tree.map(lambda u: step_scale * u, updates)
     return (optax.apply_updates(params, updates), opt_state), metrics
 
   def deal(x, order):
@@ -283,10 +289,27 @@ def tpo_loss_fn(config, networks):
   return lambda params, batch: loss(params, batch=batch)
 
 
-def sgd(config, loss_fn, optimizer, params, opt_state, data, key):
-  """`_sgd` with the config's epochs and minibatch size: (params, opt_state, metrics)."""
+def step_scale(config, iteration: jax.Array) -> jax.Array | None:
+  """The learning rate's factor at 0-based `iteration` ([] int): 1 - iteration / N with
+  `anneal_learning_rate` (1 at the first iteration, 1/N at the last), else None (constant)."""
+  if not config.anneal_learning_rate:
+    return None
+  return 1.0 - iteration.astype(jnp.float32) / config.num_iterations
+
+
+def sgd(config, loss_fn, optimizer, params, opt_state, data, key, iteration):
+  """`_sgd` with the config's epochs, minibatch size and learning-rate schedule at `iteration`
+  (0-based, []): (params, opt_state, metrics)."""
   return _sgd(
-    loss_fn, optimizer, params, opt_state, data, key, config.num_epochs, config.minibatch_size
+    loss_fn,
+    optimizer,
+    params,
+    opt_state,
+    data,
+    key,
+    config.num_epochs,
+    config.minibatch_size,
+    step_scale(config, iteration),
   )
 
 
@@ -363,7 +386,14 @@ def ppo_iteration(config, env, networks, optimizer, state: TrainState):
     target=targets,
   )
   params, opt_state, sgd_metrics = sgd(
-    config, ppo_loss_fn(config, networks), optimizer, params, state.opt_state, data, key_sgd
+    config,
+    ppo_loss_fn(config, networks),
+    optimizer,
+    params,
+    state.opt_state,
+    data,
+    key_sgd,
+    state.iteration,
   )
   critic = {"value/explained_variance": losses.explained_variance(tr.value, targets)}
   return _finish(
@@ -453,6 +483,7 @@ def tpo_iteration(config, env, networks, optimizer, search_fn, state: TrainState
     state.opt_state,
     _merge_replay_and_time(data),
     key_sgd,
+    state.iteration,
   )
   search_metrics = {
     "search/root_value": jnp.mean(tr.extras["root_value"]),
