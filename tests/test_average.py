@@ -9,6 +9,20 @@ import pytest
 from tpo_jax import checkpoint, envs, parallel, train, train_step
 from tpo_jax import config as config_lib
 
+# The fields of a TrainState saved before `average` existed (the committed tests/data checkpoints).
+OLD_LAYOUT = (
+  "params",
+  "opt_state",
+  "obs_stats",
+  "reward_stats",
+  "env_state",
+  "episodes",
+  "replay",
+  "key",
+  "iteration",
+  "env_steps",
+)
+
 
 def _config(**overrides):
   base = dict(
@@ -114,6 +128,9 @@ def test_checkpoints_with_and_without_an_average_restore_into_either_run(
   saved_config = _config(policy_average=saved_with)
   env, state = _trained(saved_config)
   source = _save(tmp_path, saved_config, state, env)
+  raw, _ = checkpoint.restore_raw(source)
+  # Off, a checkpoint has the layout of one saved before the option existed (tests/data/*).
+  assert set(raw) == set(OLD_LAYOUT) | ({"average"} if saved_with > 0 else set())
   restored = _restored(_config(policy_average=run_with), source)
   for a, b in zip(jax.tree.leaves(restored.params), jax.tree.leaves(state.params), strict=True):
     np.testing.assert_array_equal(a, b)

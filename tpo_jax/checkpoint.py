@@ -18,6 +18,7 @@ previous one.
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import json
 import logging
@@ -127,7 +128,7 @@ class Checkpointer:
     """Saves `step`; on any failure (e.g. a full disk) removes what it wrote and raises
     CheckpointError naming the step that is kept."""
     meta = {**meta, "format_version": FORMAT_VERSION, "step": int(step)}
-    state = jax.tree.map(_fill_empty, state)
+    state = jax.tree.map(_fill_empty, _stored_fields(state))
     step_dir = os.path.join(self.directory, str(int(step)))
     # A failing save makes orbax log each failed write (absl) and asyncio each failed task: the
     # CheckpointError below says it once instead.
@@ -308,6 +309,17 @@ def check_compatible(meta: dict, expected: dict, path: str) -> None:
       )
 
 
+def _stored_fields(state: Any) -> Any:
+  """What a checkpoint stores of `state`: a dataclass (TrainState) as the dict of its fields, less
+  those that are None (an option's field that is off, `TrainState.average`), so a state saved
+  with the option off has the layout of one saved before the field existed; other trees as
+  they are."""
+  if not dataclasses.is_dataclass(state):
+    return state
+  fields = {f.name: getattr(state, f.name) for f in dataclasses.fields(state)}
+  return {name: value for name, value in fields.items() if value is not None}
+
+
 def restore(path: str, target: Any, expected: dict, meta: dict | None = None) -> tuple[Any, dict]:
   """Restores the full state at `path` into the structure of `target` (a TrainState). `meta`:
   what `read_meta(path)` returned, if the caller has verified the step already (once per load)."""
@@ -316,7 +328,8 @@ def restore(path: str, target: Any, expected: dict, meta: dict | None = None) ->
   else:
     directory, step = resolve(path)
   check_compatible(meta, expected, path)
-  abstract = jax.tree.map(lambda x: ocp.utils.to_shape_dtype_struct(_fill_empty(x)), target)
+  stored = _stored_fields(target)
+  abstract = jax.tree.map(lambda x: ocp.utils.to_shape_dtype_struct(_fill_empty(x)), stored)
   try:
     manager = ocp.CheckpointManager(directory)
     state = manager.restore(
@@ -328,6 +341,8 @@ def restore(path: str, target: Any, expected: dict, meta: dict | None = None) ->
       f"checkpoint {directory}/{step} is corrupt or does not match this "
       f"program's state ({_reason(e)})"
     ) from None
+  if dataclasses.is_dataclass(target):
+    state = target.replace(**state)
   # Zero-size leaves were stored as one element; give them back their real (empty) shape.
   state = jax.tree.map(
     lambda r, t: jnp.zeros(t.shape, t.dtype) if np.size(t) == 0 else r, state, target
