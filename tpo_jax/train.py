@@ -270,7 +270,7 @@ def _host_row(metrics: dict, seeds: int) -> dict:
   """Host floats: the mean over seeds, and with several seeds each seed's returns too."""
   row = {k: float(np.mean(v)) for k, v in metrics.items()}
   if seeds > 1:
-    for k in ("train/return", "eval/return", "eval_avg/return"):
+    for k in ("train/return", "eval/return", AVERAGE_PREFIX + "return"):
       if k in metrics:
         row.update({f"{k}/seed{i}": float(v) for i, v in enumerate(np.ravel(metrics[k]))})
   return row
