@@ -129,8 +129,8 @@ def test_results_keep_eval_returns_and_seed_sets(results_dir):
   pendulum = [r for r in results if r.env == "pendulum"]
   assert sorted({r.seed_set for r in pendulum}) == [(0, 1), (1000, 1001)]
   first = next(r for r in pendulum if r.seed_set == (1000, 1001) and r.seed == "1001")
-  assert first.finals == {"ppo": -190.0, "tpo": -200.0}
-  assert first.eval_finals == {"ppo": -130.0, "tpo": -130.0}
+  assert first.final(report.RETURN_KEY) == {"ppo": -190.0, "tpo": -200.0}
+  assert first.final(report.EVAL_KEY) == {"ppo": -130.0, "tpo": -130.0}
 
 
 def test_table3_rows_per_seed_set_and_both_together(results_dir):
@@ -232,10 +232,11 @@ def test_late_evaluations_average_the_last_three_after_the_switch(tmp_path):
   with open(os.path.join(root, "sweep.json"), "w") as f:
     json.dump({"name": "late_suite", "envs": ["pendulum", "mountaincar"]}, f)
   results = {r.env + r.seed: r for r in report.load_results(root)}
-  assert results["pendulum0"].late_finals == pytest.approx({"ppo": 12.0, "tpo": 67.0 / 3})
-  assert results["pendulum1"].late_finals == pytest.approx({"ppo": 20.0, "tpo": 25.0})
-  assert results["pendulum0"].eval_finals == {"ppo": 14.0, "tpo": 5.0}
-  assert results["mountaincar0"].late_finals == {}
+  late = {"ppo": 12.0, "tpo": 67.0 / 3}
+  assert results["pendulum0"].final(report.LATE_KEY) == pytest.approx(late)
+  assert results["pendulum1"].final(report.LATE_KEY) == pytest.approx({"ppo": 20.0, "tpo": 25.0})
+  assert results["pendulum0"].final(report.EVAL_KEY) == {"ppo": 14.0, "tpo": 5.0}
+  assert results["mountaincar0"].final(report.LATE_KEY) == {}
   report.write_report(root)
   head, rows = _rows(_table(root), "| Env | Seed set | Seeds |")
   assert head[-4:] == [
@@ -276,8 +277,8 @@ def test_the_averaged_policy_has_its_own_columns_where_a_run_kept_one(tmp_path):
   with open(os.path.join(root, "sweep.json"), "w") as f:
     json.dump({"name": "avg_suite", "envs": ["pendulum", "mountaincar"]}, f)
   results = {r.env + r.seed: r for r in report.load_results(root)}
-  assert results["pendulum0"].avg_finals == {"ppo": -160.0, "tpo": -140.0}
-  assert results["mountaincar0"].avg_finals == {}
+  assert results["pendulum0"].final(report.AVG_KEY) == {"ppo": -160.0, "tpo": -140.0}
+  assert results["mountaincar0"].final(report.AVG_KEY) == {}
   report.write_report(root)
   table = _table(root)
   assert "moving average (`policy_average`)" in table

@@ -310,12 +310,12 @@ def test_report_of_vmapped_and_resumed_runs(tmp_path):
     (run_dir / "final_metrics.json").write_text(json.dumps(rows[-1]))
   results = report.load_results(str(tmp_path / "per_seed"))
   assert [r.seed for r in results] == ["0", "1", "2"]
-  assert [r.finals["ppo"] for r in results] == [-4.0, -5.0, -6.0]
+  assert [r.final(report.RETURN_KEY)["ppo"] for r in results] == [-4.0, -5.0, -6.0]
   steps, values = results[1].curves["ppo"]
   np.testing.assert_array_equal(steps, [64, 128, 192, 256])
   np.testing.assert_array_equal(values, [-2.0, -3.0, -4.0, -5.0])
   (mean,) = report.load_results(str(tmp_path / "means"))
-  assert mean.seed == "0-2 (mean of 3)" and mean.finals == {"ppo": -4.0}
+  assert mean.seed == "0-2 (mean of 3)" and mean.final(report.RETURN_KEY) == {"ppo": -4.0}
   assert np.isnan(mean.curves["ppo"][1][0])
   paths = report.write_report(str(tmp_path / "per_seed"))
   assert sorted(os.path.basename(p) for p in paths) == [

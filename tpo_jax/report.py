@@ -102,25 +102,18 @@ class Result:
   config: config_lib.Config
   device: str
   curves: dict  # algo -> (env_steps [R], train/return [R])
-  finals: dict  # algo -> final train/return, for finished branches only
-  # algo -> final eval/return (final_metrics.json's evaluation), finished branches only
-  eval_finals: dict = dataclasses.field(default_factory=dict)
-  # algo -> mean eval/return of the last LATE_EVALS evaluations, where all are after the switch
-  late_finals: dict = dataclasses.field(default_factory=dict)
-  # algo -> final eval_avg/return (the parameters' moving average), where the run kept one
-  avg_finals: dict = dataclasses.field(default_factory=dict)
+  # metric (one of METRICS) -> algo -> its final value, finished branches only: the last
+  # train/return and eval/return (final_metrics.json), the mean eval/return of the last
+  # LATE_EVALS evaluations where all are after the switch, the last eval_avg/return where the
+  # run kept a moving average
+  finals: dict
   # The seeds trained together in this run's program (a vmapped `seeds0_1_2_3_4` folder); ()
   # for a one-seed run: every one-seed run of a grid point is one seed set.
   seed_set: tuple = ()
 
   def final(self, metric: str) -> dict:
-    """algo -> the final value of `metric` (one of METRICS)."""
-    return {
-      RETURN_KEY: self.finals,
-      EVAL_KEY: self.eval_finals,
-      LATE_KEY: self.late_finals,
-      AVG_KEY: self.avg_finals,
-    }[metric]
+    """algo -> the final value of `metric` (one of METRICS); {} where no branch has it."""
+    return self.finals.get(metric, {})
 
   @property
   def switch_steps(self) -> int:
@@ -211,12 +204,13 @@ def load_results(results_dir: str) -> list[Result]:
     ]
     for seed, key in keys:
       curves = {a: _curve(rows, key) for a, (rows, _) in sources.items() if rows}
-      finals = {a: _final(os.path.join(d, run_dir_lib.FINAL), key) for a, d in done}
-      eval_key = EVAL_KEY + key[len(RETURN_KEY) :]  # eval/return or eval/return/seed<i>
-      evals = {a: _final(os.path.join(d, run_dir_lib.FINAL), eval_key) for a, d in done}
-      late = {a: _late(sources[a][0], eval_key, switch) for a, _ in done}
-      avg_key = AVG_KEY + key[len(RETURN_KEY) :]
-      averaged = {a: _final(os.path.join(d, run_dir_lib.FINAL), avg_key) for a, d in done}
+      suffix = key[len(RETURN_KEY) :]  # "" or /seed<i>
+      saved = {a: os.path.join(d, run_dir_lib.FINAL) for a, d in done}
+      values = {
+        m: {a: _final(f, m + suffix) for a, f in saved.items()}
+        for m in (RETURN_KEY, EVAL_KEY, AVG_KEY)
+      }
+      values[LATE_KEY] = {a: _late(sources[a][0], EVAL_KEY + suffix, switch) for a in saved}
       results.append(
         Result(
           env=record["env"],
@@ -227,10 +221,9 @@ def load_results(results_dir: str) -> list[Result]:
           config=config,
           device=record.get("device", "?"),
           curves=curves,
-          finals={a: v for a, v in finals.items() if v is not None},
-          eval_finals={a: v for a, v in evals.items() if v is not None},
-          late_finals={a: v for a, v in late.items() if v is not None},
-          avg_finals={a: v for a, v in averaged.items() if v is not None},
+          finals={
+            m: {a: v for a, v in by_algo.items() if v is not None} for m, by_algo in values.items()
+          },
           seed_set=tuple(seeds) if len(seeds) > 1 else (),
         )
       )
@@ -526,7 +519,7 @@ SHORT = {
 def table3(results: list[Result], envs: list[str]) -> tuple[list[str], list[dict]]:
   """Markdown lines and rows: min, avg and max over seeds of the final train/return, per algorithm,
   one row per seed set (and all sets together when there are several)."""
-  algos = [a for a in ALGOS if any(a in r.finals or a in r.curves for r in results)]
+  algos = [a for a in ALGOS if any(a in r.final(RETURN_KEY) or a in r.curves for r in results)]
   both = len(algos) == 2
   labels = _labels(results)
   head = ["Env", "Run"] if len(labels) > 1 else ["Env", "Source"]
@@ -718,7 +711,7 @@ def aggregates(results: list[Result], envs: list[str]) -> tuple[list[str], dict]
   """Per env and seed set, for train/return and eval/return: IQM with stratified-bootstrap 95%
   CIs; where both ran, P(TPO > PPO) over all pairs of seeds and the paired win rate (each seed's
   TPO branch against its own PPO twin). Then the same across envs, normalised."""
-  algos = [a for a in ALGOS if any(a in r.finals for r in results)]
+  algos = [a for a in ALGOS if any(a in r.final(RETURN_KEY) for r in results)]
   metrics = _metrics(results)
   lines, per_env = _per_env(results, envs, algos, metrics)
   across_lines, across = _across_envs(results, envs, algos, metrics)
@@ -760,8 +753,8 @@ def write_report(results_dir: str) -> list[str]:
 
   table_lines, table_rows = table3(results, envs)
   agg_lines, agg = aggregates(results, envs)
-  both = all(any(a in r.finals for r in results) for a in ALGOS)
-  has_tpo = any("tpo" in r.finals for r in results)
+  both = all(any(a in r.final(RETURN_KEY) for r in results) for a in ALGOS)
+  has_tpo = any("tpo" in r.final(RETURN_KEY) for r in results)
   has_eval = EVAL_KEY in _metrics(results)
   has_late = LATE_KEY in _metrics(results)
   has_avg = AVG_KEY in _metrics(results)
