@@ -402,3 +402,26 @@ def test_annealed_learning_rate_scales_each_step_and_is_off_by_default():
     moved[x.anneal_learning_rate] = jax.tree.map(lambda a, b: a - b, new.params, state.params)
   for a, b in zip(jax.tree.leaves(moved[True]), jax.tree.leaves(moved[False]), strict=True):
     np.testing.assert_allclose(a, 0.25 * b, atol=1e-7)  # float32 params minus params
+
+
+def test_tpo_num_epochs_sets_the_tpo_phase_passes_only():
+  """tpo_num_epochs = E: a TPO iteration takes E x (T / minibatch) Adam steps; 0 is num_epochs,
+  bit for bit; the PPO phase keeps num_epochs."""
+  import optax
+
+  c = _tpo_config(total_steps=16 * 16 * 4)  # T = 256, minibatch 64: 4 steps per epoch
+  env = envs.load("point", c.episode_length)
+  state = jax.jit(train_step.make_train_step(c, env, ("ppo", "tpo"))[0])(jax.random.PRNGKey(0))
+  counts, params = {}, {}
+  for epochs in (0, c.num_epochs, 2 * c.num_epochs):
+    x = dataclasses.replace(c, tpo_num_epochs=epochs)
+    step = jax.jit(train_step.make_train_step(x, env, ("ppo", "tpo"))[1])
+    for phase in (False, True):
+      new, _ = step(state, jnp.asarray(phase))
+      counts[epochs, phase] = int(optax.tree_utils.tree_get(new.opt_state, "count"))
+      params[epochs, phase] = new.params
+  assert counts[0, True] == counts[c.num_epochs, True] == c.num_epochs * 4
+  assert counts[2 * c.num_epochs, True] == 2 * c.num_epochs * 4
+  assert {counts[e, False] for e in (0, c.num_epochs, 2 * c.num_epochs)} == {c.num_epochs * 4}
+  chex.assert_trees_all_equal(params[0, True], params[c.num_epochs, True])
+  chex.assert_trees_all_equal(params[0, False], params[2 * c.num_epochs, False])

@@ -97,6 +97,12 @@ class Config:
   replay_iterations: int = setting(
     0, "M, past TPO iterations replayed beside the current one", at_least(0)
   )
+  tpo_num_epochs: int = setting(
+    0,
+    "SGD passes of Eq. (9) over the TPO phase's replay each iteration (0: num_epochs, as in"
+    " the PPO phase; Table 2 gives one epoch count)",
+    at_least(0),
+  )
   mean_play_fraction: float = setting(
     0.0,
     "share of each batch's envs that play the policy's mean instead of the search's pick; their"

@@ -73,6 +73,7 @@ TPO_FIELDS = (
   "sigma_coef",
   "log_sigma_loss",
   "replay_iterations",
+  "tpo_num_epochs",
   "tpo_learning_rate",
 ) + tuple(name for name in SearchConfig.field_names() if name != "discount")
 

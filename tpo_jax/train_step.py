@@ -297,9 +297,9 @@ def step_scale(config, iteration: jax.Array) -> jax.Array | None:
   return 1.0 - iteration.astype(jnp.float32) / config.num_iterations
 
 
-def sgd(config, loss_fn, optimizer, params, opt_state, data, key, iteration):
-  """`_sgd` with the config's epochs, minibatch size and learning-rate schedule at `iteration`
-  (0-based, []): (params, opt_state, metrics)."""
+def sgd(config, loss_fn, optimizer, params, opt_state, data, key, iteration, num_epochs=None):
+  """`_sgd` with the config's epochs (or `num_epochs`), minibatch size and learning-rate
+  schedule at `iteration` (0-based, []): (params, opt_state, metrics)."""
   return _sgd(
     loss_fn,
     optimizer,
@@ -307,7 +307,7 @@ def sgd(config, loss_fn, optimizer, params, opt_state, data, key, iteration):
     opt_state,
     data,
     key,
-    config.num_epochs,
+    num_epochs or config.num_epochs,
     config.minibatch_size,
     step_scale(config, iteration),
   )
@@ -484,6 +484,7 @@ def tpo_iteration(config, env, networks, optimizer, search_fn, state: TrainState
     _merge_replay_and_time(data),
     key_sgd,
     state.iteration,
+    config.tpo_num_epochs,
   )
   search_metrics = {
     "search/root_value": jnp.mean(tr.extras["root_value"]),
