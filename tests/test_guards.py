@@ -39,16 +39,14 @@ def tpo_from_saved_checkpoint(task="pendulum", iterations=TPO_GUARD_ITERATIONS, 
   and after a few TPO iterations."""
   import make_guard_checkpoint as fixture
 
-  from tpo_jax import checkpoint
   from tpo_jax import train as train_cli
 
   c = config_lib.make(task, overrides={**fixture.OVERRIDES, **overrides})
   env = envs.for_config(c)
   init_fn, step_fn = train_step.make_train_step(c, env, ("tpo",))
   target = jax.jit(init_fn)(jax.random.PRNGKey(1))
-  state, _ = checkpoint.restore(
-    os.path.join(fixture.path(task), "checkpoints"), target, train_cli._expected_meta(c, env)
-  )
+  source = os.path.join(fixture.path(task), "checkpoints")
+  state = train_cli.restore_state(c, target, source, train_cli._expected_meta(c, env))
   probe = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(5), 256)).obs
   before = _policy_std_and_eval(c, env, state, probe)
   step_fn = jax.jit(step_fn)

@@ -536,6 +536,37 @@ def _make_evaluator(config: config_lib.Config, env):
   return evaluate
 
 
+def restore_state(config: config_lib.Config, state, source: str, expected: dict, meta=None):
+  """`state` (a fresh TrainState of `config`, the restore's target and layout) read from the
+  checkpoint `source`, whatever replay size M it was saved with; `meta` is what
+  `checkpoint.read_meta(source)` returned (read here when None)."""
+  if meta is None:
+    meta = checkpoint_lib.read_meta(source)[2]
+  # The replay buffer holds M + 1 rollouts; a checkpoint saved with another M (every PPO one
+  # holds none) is read at its own size and resized (`Replay.resized`).
+  saved = meta["config"].get("replay_iterations", 0) + 1
+  want = config.replay_iterations + 1
+
+  def resized(state, size):
+    fn = lambda r: r.resized(size)
+    return state.replace(replay=(jax.vmap(fn) if config.num_seeds > 1 else fn)(state.replay))
+
+  # orbax reads each array straight onto the target's sharding, whatever the device count of the
+  # run that saved it.
+  target = state if saved == want else resized(state, saved)  # the fresh buffer is empty
+  # The parameters' moving average is read where the checkpoint holds one; a run that keeps one
+  # but starts from a checkpoint without (every PPO one saved before the option) starts it at the
+  # restored parameters.
+  has_average = meta["config"].get("policy_average", 0.0) > 0
+  target = target.replace(average=target.params if has_average else None)
+  state, _ = checkpoint_lib.restore(source, target, expected, meta)
+  if saved != want:
+    state = resized(state, want)
+  keep = config.policy_average > 0
+  average = state.average if state.average is not None else state.params
+  return state.replace(average=average if keep else None)
+
+
 def _build(
   config: config_lib.Config, env, phases, mesh, source: str | None, expected: dict, meta=None
 ):
@@ -555,32 +586,8 @@ def _build(
   print(parallel.describe(mesh, config.num_envs))
   state = init_fn(keys)
   if source:
-    if meta is None:
-      meta = checkpoint_lib.read_meta(source)[2]
-    # The replay buffer holds M + 1 rollouts; a checkpoint saved with another M (every PPO one
-    # holds none) is read at its own size and resized (`Replay.resized`).
-    saved = meta["config"].get("replay_iterations", 0) + 1
-    want = config.replay_iterations + 1
-
-    def resized(state, size):
-      fn = lambda r: r.resized(size)
-      return state.replace(replay=(jax.vmap(fn) if config.num_seeds > 1 else fn)(state.replay))
-
-    # orbax reads each array straight onto this mesh's sharding (the target's), whatever the
-    # device count of the run that saved it; device_put also places the zero-size leaves.
-    target = state if saved == want else resized(state, saved)  # the fresh buffer is empty
-    # The parameters' moving average is read where the checkpoint holds one; a run that keeps
-    # one but starts from a checkpoint without (every PPO one saved before the option) starts it
-    # at the restored parameters.
-    has_average = meta["config"].get("policy_average", 0.0) > 0
-    target = target.replace(average=target.params if has_average else None)
-    state, _ = checkpoint_lib.restore(source, target, expected, meta)
-    if saved != want:
-      state = resized(state, want)
-    keep = config.policy_average > 0
-    average = state.average if state.average is not None else state.params
-    state = state.replace(average=average if keep else None)
-    state = jax.device_put(state, shardings)
+    state = restore_state(config, state, source, expected, meta)
+    state = jax.device_put(state, shardings)  # places the zero-size leaves too
   return state, step_fn
 
 
