@@ -228,7 +228,8 @@ def test_resume_falls_back_to_the_newest_intact_checkpoint(run, capsys):
 def test_tpo_restores_a_ppo_checkpoint_saved_with_another_replay_size(tmp_path, capsys, seeds):
   # The PPO run keeps M = 0 (a buffer of one empty slot); the TPO run replays M = 2.
   common = [*SMALL, "--num_seeds", seeds, "--run_dir", str(tmp_path)]
-  assert _main(capsys, *common, "--mode", "ppo", "--total_steps", str(IT), "--name", "p")[0] == 0
+  ppo = ["--mode", "ppo", "--replay_iterations", "0", "--total_steps", str(IT), "--name", "p"]
+  assert _main(capsys, *common, *ppo)[0] == 0
   rc, out, err = _main(
     capsys,
     *common,

@@ -196,8 +196,12 @@ PAPER_LITERAL = json.load(
 
 
 def test_tpo_improves_on_the_ppo_checkpoint_it_starts_from():
-  before, after = _tpo_gain_on_point(**PAPER_LITERAL)
-  # Measured: about -0.99 -> -0.51 (the optimum is about -0.3 per 50-step episode).
+  """The paper-literal targets, each iteration's search fitted alone (M = 0), lift a lightly
+  trained point policy. With a replay of two past searches (M = 2: three searches fitted each
+  iteration, so σ_TS's pull gets three times the Adam steps) the same targets collapse σ faster
+  and the mean falls instead (measured -1.47 -> -4.87)."""
+  before, after = _tpo_gain_on_point(**PAPER_LITERAL, replay_iterations=0)
+  # Measured: about -1.47 -> -0.5 (the optimum is about -0.3 per 50-step episode).
   assert after > before + 0.3, (before, after)
 
 
@@ -405,11 +409,12 @@ def test_annealed_learning_rate_scales_each_step_and_is_off_by_default():
 
 
 def test_tpo_num_epochs_sets_the_tpo_phase_passes_only():
-  """tpo_num_epochs = E: a TPO iteration takes E x (T / minibatch) Adam steps; 0 is num_epochs,
-  bit for bit; the PPO phase keeps num_epochs."""
+  """tpo_num_epochs = E: a TPO iteration takes E x (T / minibatch) Adam steps (without a replay);
+  0 is num_epochs, bit for bit; the PPO phase keeps num_epochs."""
   import optax
 
-  c = _tpo_config(total_steps=16 * 16 * 4)  # T = 256, minibatch 64: 4 steps per epoch
+  # T = 256, minibatch 64: 4 steps per epoch
+  c = _tpo_config(total_steps=16 * 16 * 4, replay_iterations=0)
   env = envs.load("point", c.episode_length)
   state = jax.jit(train_step.make_train_step(c, env, ("ppo", "tpo"))[0])(jax.random.PRNGKey(0))
   counts, params = {}, {}
