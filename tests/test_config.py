@@ -1,7 +1,9 @@
 """Config resolution and the one-line errors for bad input (before anything compiles)."""
 
 import dataclasses
+import glob
 import json
+import os
 
 import pytest
 
@@ -205,3 +207,18 @@ def test_config_file_and_env_flag_must_agree(tmp_path):
   assert (c.env, c.num_envs, c.episode_length) == ("point", 8, 50)  # point's own diff applies
   _, c = train_cli.parse(["--config", str(path), "--env", "point", "--num_envs", "16"])
   assert c.num_envs == 16  # the command line overrides the file
+
+
+CONFIG_FILES = sorted(
+  glob.glob(os.path.join(os.path.dirname(__file__), "..", "experiments", "configs", "*.json"))
+)
+
+
+@pytest.mark.parametrize("path", CONFIG_FILES, ids=os.path.basename)
+def test_the_documented_config_files_load_and_set_what_they_say(path):
+  """Every `--config experiments/configs/<name>.json` (README, docs/fidelity.md: paper_literal,
+  replay_bounded) parses, and each field it names takes the file's value."""
+  _, c = train_cli.parse(["--env", "pendulum", "--config", path])
+  for field, value in json.load(open(path)).items():
+    assert c.get(field) == value, field
+  assert c != config.make("pendulum")
