@@ -201,7 +201,7 @@ def test_tpo_improves_on_the_ppo_checkpoint_it_starts_from():
   iteration, so σ_TS's pull gets three times the Adam steps) the same targets collapse σ faster
   and the mean falls instead (measured -1.47 -> -4.87)."""
   before, after = _tpo_gain_on_point(**PAPER_LITERAL, replay_iterations=0)
-  # Measured: about -1.47 -> -0.5 (the optimum is about -0.3 per 50-step episode).
+  # Measured: -1.47 -> -0.41 (the optimum is about -0.3 per 50-step episode).
   assert after > before + 0.3, (before, after)
 
 
