@@ -217,7 +217,7 @@ CONFIG_FILES = sorted(
 @pytest.mark.parametrize("path", CONFIG_FILES, ids=os.path.basename)
 def test_the_documented_config_files_load_and_set_what_they_say(path):
   """Every `--config experiments/configs/<name>.json` (README, docs/fidelity.md: paper_literal,
-  replay_bounded) parses, and each field it names takes the file's value."""
+  no_replay_policy_sigma) parses, and each field it names takes the file's value."""
   _, c = train_cli.parse(["--env", "pendulum", "--config", path])
   for field, value in json.load(open(path)).items():
     assert c.get(field) == value, field

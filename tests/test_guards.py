@@ -62,23 +62,25 @@ def pendulum_guard():
 
 def test_tpo_from_a_saved_pendulum_checkpoint_keeps_its_std(pendulum_guard):
   """Regression guard for the sigma collapse: a few TPO iterations from a saved PPO checkpoint
-  must keep the policy's std above half its value at the switch. Measured: 0.56 -> 0.58 with the
-  defaults; the paper-literal targets collapse it (next test)."""
+  must keep the policy's std above half its value at the switch. Measured: 0.56 -> 0.56 with the
+  defaults (0.58 with the defaults before 2026-12-20: M = 0, sigma_TS the policy's std); the
+  paper-literal reading collapses it (next test)."""
   (std_before, _), (std_after, _) = pendulum_guard
   assert std_after > 0.5 * std_before, (std_before, std_after)
 
 
 def test_tpo_from_a_saved_pendulum_checkpoint_keeps_its_deterministic_return(pendulum_guard):
   """...and the policy mean must not end below the PPO policy it started from. Measured: -192.6
-  -> -170.5 (8 more PPO iterations from the same checkpoint: -177.4)."""
+  -> -168.4 (before 2026-12-20's defaults: -170.5; 8 more PPO iterations from the same
+  checkpoint: -177.4)."""
   (_, ret_before), (_, ret_after) = pendulum_guard
   assert ret_after >= ret_before, (ret_before, ret_after)
 
 
 def test_the_guard_catches_the_paper_literal_collapse():
-  """The guard can fail: with sigma_TS the visits' spread, raw Q and no reward normalisation
-  (`experiments/configs/paper_literal.json`) the std falls 0.56 -> 0.17 and the deterministic
-  return to -204.7 in the same 8 iterations."""
+  """The guard can fail: with sigma_TS the visits' spread, raw Q, no reward normalisation and
+  no replay (`experiments/configs/paper_literal.json`) the std falls 0.56 -> 0.17 and the
+  deterministic return to -204.7 in the same 8 iterations."""
   (std_before, _), (std_after, _) = tpo_from_saved_checkpoint("pendulum", **PAPER_LITERAL)
   assert std_after < 0.5 * std_before, (std_before, std_after)
 
@@ -91,8 +93,8 @@ def reacher_guard():
 def test_tpo_from_a_saved_reacher_checkpoint_keeps_std_and_deterministic_return(reacher_guard):
   """The same guard on an MJX task: brax's reacher at solver 2 / 5, its checkpoint seed 0 of the
   suite's run at the switch (50 PPO iterations, deterministic return about -7.3). Measured on
-  CPU (2026-12-16): 8 default TPO iterations -7.26 -> -6.96, std 0.19 -> 0.20; 8 more PPO
-  iterations from the same checkpoint -7.16."""
+  CPU (2026-12-20): 8 default TPO iterations -7.26 -> -6.57, std 0.193 -> 0.189 (the defaults
+  before 2026-12-20: -6.96, std 0.20); 8 more PPO iterations from the same checkpoint -7.16."""
   (std_before, ret_before), (std_after, ret_after) = reacher_guard
   assert std_after > 0.5 * std_before, (std_before, std_after)
   assert ret_after >= ret_before, (ret_before, ret_after)
@@ -106,8 +108,9 @@ def cartpole_guard():
 def test_tpo_from_a_saved_cartpole_checkpoint_keeps_std_and_deterministic_return(cartpole_guard):
   """The same guard on the Control Suite's cartpole swing-up (MJX, solver 1 / 4, 200-step
   episodes), its checkpoint seed 0 of the suite's run at the switch (50 PPO iterations).
-  Measured on CPU (2026-12-17): 8 default TPO iterations 97.7 -> 120.1, std 0.41 -> 0.40; 8 more
-  PPO iterations from the same checkpoint 102.5."""
+  Measured on CPU (2026-12-20): 8 default TPO iterations 97.7 -> 127.4, std 0.41 -> 0.39 (the
+  defaults before 2026-12-20: 120.1, std 0.40); 8 more PPO iterations from the same checkpoint
+  102.5."""
   (std_before, ret_before), (std_after, ret_after) = cartpole_guard
   assert std_after > 0.5 * std_before, (std_before, std_after)
   assert ret_after >= ret_before, (ret_before, ret_after)

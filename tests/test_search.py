@@ -581,7 +581,7 @@ def test_every_named_variant_is_a_function():
 def test_config_defaults_are_table_2_and_train():
   """Table 2's numbers, with the Q transform and sigma_TS that train (the base Config's search)."""
   c = SearchConfig()
-  assert c == config_lib.BASE.search and (c.q_transform, c.sigma_target) == ("minmax", "policy")
+  assert c == config_lib.BASE.search and (c.q_transform, c.sigma_target) == ("minmax", "bounded")
   assert dataclasses.replace(c, **search_config.PAPER_LITERAL).q_transform == "none"
   assert (c.num_simulations, c.num_actions, c.c_puct) == (32, 32, 3.0)
   assert (c.dirichlet_alpha, c.dirichlet_weight, c.discount, c.temperature) == (1.75, 0.5, 0.99, 5)

@@ -196,11 +196,12 @@ PAPER_LITERAL = json.load(
 
 
 def test_tpo_improves_on_the_ppo_checkpoint_it_starts_from():
-  """The paper-literal targets, each iteration's search fitted alone (M = 0), lift a lightly
-  trained point policy. With a replay of two past searches (M = 2: three searches fitted each
-  iteration, so σ_TS's pull gets three times the Adam steps) the same targets collapse σ faster
-  and the mean falls instead (measured -1.47 -> -4.87)."""
-  before, after = _tpo_gain_on_point(**PAPER_LITERAL, replay_iterations=0)
+  """The paper-literal reading (paper_literal.json: its targets, each iteration's search fitted
+  alone, M = 0) lifts a lightly trained point policy. With a replay of two past searches (M = 2:
+  three searches fitted each iteration, so σ_TS's pull gets three times the Adam steps) the same
+  targets collapse σ faster and the mean falls instead (measured -1.47 -> -4.87)."""
+  assert PAPER_LITERAL["replay_iterations"] == 0
+  before, after = _tpo_gain_on_point(**PAPER_LITERAL)
   # Measured: -1.47 -> -0.41 (the optimum is about -0.3 per 50-step episode).
   assert after > before + 0.3, (before, after)
 
@@ -210,7 +211,8 @@ def test_tpo_improves_on_the_ppo_checkpoint_it_starts_from():
   reason="known shortfall (docs/fidelity.md): after 6 PPO "
   "iterations the critic explains none of the return's variance (-0.26), the "
   "search ranks children by r + gamma v(s') and the default TPO phase degrades "
-  "the mean: -1.36 -> -21.5 measured (PPO continued: -0.22)",
+  "the mean: -1.36 -> -24.9 measured (-21.5 with M = 0 and sigma_TS the policy's std; PPO"
+  " continued: -0.22)",
 )
 def test_default_tpo_improves_on_a_lightly_trained_point_policy():
   before, after = _tpo_gain_on_point()

@@ -95,7 +95,10 @@ class Config:
     3e-4, "Adam's step in the TPO phase (Table 2: 3e-4 and 9e-4)", positive()
   )
   replay_iterations: int = setting(
-    0, "M, past TPO iterations replayed beside the current one", at_least(0)
+    2,
+    "M, past TPO iterations replayed beside the current one (0: only the current one, Algorithm"
+    " 1's synchronous reading)",
+    at_least(0),
   )
   tpo_num_epochs: int = setting(
     0,

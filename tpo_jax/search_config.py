@@ -81,7 +81,7 @@ class SearchConfig:
     one_of(Q_TRANSFORMS),
   )
   sigma_target: str = setting(
-    "policy",
+    "bounded",
     "definition of sigma_TS (tree.root_statistics, docs/fidelity.md)",
     one_of(SIGMA_TARGETS),
   )
