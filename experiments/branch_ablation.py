@@ -9,10 +9,19 @@ switch, so they differ only in what the spec says. Rows (every 5 iterations, and
 with the deterministic eval return) go to `<spec>.jsonl` beside the spec, a table to `<spec>.md`.
 The sweep runner (`python -m tpo_jax.sweep`) is for full runs; this script is for cheap ablations
 of the second phase.
+
+Optional spec fields: `eval_envs` (episodes per evaluation, default 16), `eval_key` (their PRNG
+key, default 99; every branch is evaluated on the same episodes), `eval_sigma` (also play the
+policy's mean plus N(0, eval_sigma^2) noise: every branch at one common exploration level, so a
+branch's return is not its own sigma's), `eval_every` (evaluate inside the branches too, every
+this many iterations, for curves), `keys` (more logged metrics). Run with `--only a,b` to run
+only these branches (two processes on two cores; rows go to `<spec>.<a,b>.jsonl`), and with
+`--table` to rebuild the table from every jsonl of the spec.
 """
 
 from __future__ import annotations
 
+import glob
 import json
 import os
 import statistics
@@ -36,36 +45,57 @@ KEYS = (
 )
 
 
-def _program(env_name, seeds, overrides, phases):
+def _fixed_sigma_actor(nets, params, sigma: float):
+  """The policy's mean plus N(0, sigma^2) noise: every branch played at one exploration level."""
+
+  def act(key, obs, state):
+    del state
+    mean = nets.policy(params, obs)[0]
+    return mean + sigma * jax.random.normal(key, mean.shape), {}
+
+  return act
+
+
+def _program(env_name, seeds, overrides, phases, spec):
   c = config_lib.make(env_name, overrides={"num_seeds": seeds, **overrides})
   env = envs.for_config(c)
   init_fn, step_fn = train_step.make_train_step(c, env, phases)
   nets = train_step.make_networks(c, env)
+  key = jax.random.PRNGKey(spec.get("eval_key", 99))
+  num_envs, sigma = spec.get("eval_envs", 16), spec.get("eval_sigma")
 
   def evaluate(state):
     act = agent.mean_actor(nets, state.params)
-    return rollout.evaluate(env, act, state.obs_stats, jax.random.PRNGKey(99), 16)["eval/return"]
+    out = {"eval": rollout.evaluate(env, act, state.obs_stats, key, num_envs)["eval/return"]}
+    if sigma is not None:
+      noisy = _fixed_sigma_actor(nets, state.params, sigma)
+      out["eval_sigma"] = rollout.evaluate(env, noisy, state.obs_stats, key, num_envs)[
+        "eval/return"
+      ]
+    return out
 
   step = jax.jit(jax.vmap(step_fn, in_axes=(0, None)))
   return c, init_fn, step, jax.jit(jax.vmap(evaluate))
 
 
-def run(spec: dict, out: str) -> None:
+def run(spec: dict, out: str, only: list[str] | None = None) -> None:
   env_name, seeds, base = spec["env"], spec["seeds"], spec.get("base", {})
   switch, total = spec["switch"], spec["total"]
+  keys_logged = KEYS + tuple(spec.get("keys", ()))
+  every = spec.get("eval_every")
 
   def log(branch, it, metrics, ev=None):
     row = {
       "branch": branch,
       "it": it,
-      **{k: np.asarray(metrics[k]).tolist() for k in KEYS if k in metrics},
+      **{k: np.asarray(metrics[k]).tolist() for k in keys_logged if k in metrics},
     }
-    if ev is not None:
-      row["eval"] = np.asarray(ev).tolist()
+    for name, values in (ev or {}).items():
+      row[name] = np.asarray(values).tolist()
     with open(out, "a") as f:
       f.write(json.dumps(row) + "\n")
 
-  _, init_fn, step, evaluate = _program(env_name, seeds, base, ("ppo",))
+  _, init_fn, step, evaluate = _program(env_name, seeds, base, ("ppo",), spec)
   keys = jax.random.split(jax.random.PRNGKey(spec.get("key", 0)), seeds)
   state = jax.jit(jax.vmap(init_fn))(keys)
   start = time.time()
@@ -77,37 +107,53 @@ def run(spec: dict, out: str) -> None:
   print(f"PPO prefix: {switch} iterations in {time.time() - start:.0f} s", flush=True)
   prefix = state
   for name, overrides in spec["branches"].items():
+    if only and name not in only:
+      continue
     start = time.time()
     phases = ("ppo",) if overrides.get("_ppo") else ("tpo",)
     overrides = {k: v for k, v in overrides.items() if not k.startswith("_")}
-    _, _, step, evaluate = _program(env_name, seeds, {**base, **overrides}, phases)
+    _, _, step, evaluate = _program(env_name, seeds, {**base, **overrides}, phases, spec)
     state, flag = prefix, jnp.asarray(phases == ("tpo",))
     for it in range(switch, total):
       state, metrics = step(state, flag)
-      if it % 5 == 4 and it != total - 1:
+      if it == total - 1:
+        break
+      if every and (it + 1 - switch) % every == 0:
+        log(name, it, metrics, {f"{k}_at": v for k, v in evaluate(state).items()})
+      elif it % 5 == 4:
         log(name, it, metrics)
     ev = evaluate(state)
     log(name, total - 1, metrics, ev)
     print(
       f"{name}: {time.time() - start:.0f} s, train/return "
-      f"{np.round(np.asarray(metrics['train/return']), 1)}, eval {np.round(np.asarray(ev), 1)}",
+      f"{np.round(np.asarray(metrics['train/return']), 1)}, eval "
+      f"{np.round(np.asarray(ev['eval']), 1)}",
       flush=True,
     )
+
+
+def _above(values, ppo_values) -> str:
+  return f"{sum(a > b for a, b in zip(values, ppo_values, strict=True))}/{len(values)}"
 
 
 def table(spec: dict, rows: list[dict]) -> str:
   finals = {r["branch"]: r for r in rows if "eval" in r}
   ppo = next((r for b, r in finals.items() if spec["branches"].get(b, {}).get("_ppo")), None)
+  sigma = spec.get("eval_sigma")
+  sd = lambda x: statistics.stdev(x) if len(x) > 1 else 0.0
+  ms = lambda x: f"{statistics.mean(x):.1f} ± {sd(x):.1f}"
+  fixed = f" | eval at sigma {sigma} (mean ± sd) | seeds above PPO" if sigma is not None else ""
   lines = [
     f"# {spec['name']}: {spec['description']}",
     "",
     f"env {spec['env']}, {spec['seeds']} vmapped seeds, shared settings {spec.get('base')}, "
     f"PPO for {spec['switch']} iterations then each branch to {spec['total']} "
-    f"(T = 2048 steps per iteration).",
+    f"(T = 2048 steps per iteration); evaluations on {spec.get('eval_envs', 16)} common "
+    f"episodes.",
     "",
-    "| branch | overrides | train/return (mean ± sd) | eval/return (mean ± sd) | "
-    "seeds above PPO (train) | final policy std |",
-    "|---|---|---|---|---|---|",
+    "| branch | overrides | train/return (mean ± sd) | seeds above PPO | eval/return (mean ± sd) "
+    f"| seeds above PPO{fixed} | final policy std |",
+    "|---|---|---|---|---|---|" + ("---|---|" if sigma is not None else "") + "---|",
   ]
   for name, overrides in spec["branches"].items():
     if name not in finals:
@@ -115,39 +161,47 @@ def table(spec: dict, rows: list[dict]) -> str:
     r = finals[name]
     tr, ev = r["train/return"], r["eval"]
     std = r.get("tpo/policy_std") or r.get("ppo/policy_std") or [float("nan")]
-    above = (
-      "—"
-      if r is ppo or ppo is None
-      else f"{sum(a > b for a, b in zip(tr, ppo['train/return'], strict=True))}/{len(tr)}"
-    )
-    sd = lambda x: statistics.stdev(x) if len(x) > 1 else 0.0
-    lines.append(
-      f"| {name} | `{json.dumps(overrides)}` | {statistics.mean(tr):.1f} ± {sd(tr):.1f} "
-      f"| {statistics.mean(ev):.1f} ± {sd(ev):.1f} | {above} | "
-      f"{statistics.mean(std):.3f} |"
-    )
+    vs = lambda key, r=r: "—" if r is ppo or ppo is None else _above(r[key], ppo[key])
+    cells = [name, f"`{json.dumps(overrides)}`", ms(tr), vs("train/return"), ms(ev), vs("eval")]
+    if sigma is not None:
+      cells += [ms(r["eval_sigma"]), vs("eval_sigma")]
+    cells.append(f"{statistics.mean(std):.3f}")
+    lines.append("| " + " | ".join(cells) + " |")
   sw = finals.get("switch")
   if sw:
+    at_sigma = f", at sigma {sigma} {statistics.mean(sw['eval_sigma']):.1f}" if sigma else ""
     lines += [
       "",
       f"At the switch: train/return {statistics.mean(sw['train/return']):.1f}, "
-      f"eval/return {statistics.mean(sw['eval']):.1f}.",
+      f"eval/return {statistics.mean(sw['eval']):.1f}{at_sigma}.",
     ]
   return "\n".join(lines) + "\n"
 
 
 def main() -> None:
   path = sys.argv[1]
+  only = None
+  if "--only" in sys.argv:
+    only = sys.argv[sys.argv.index("--only") + 1].split(",")
   with open(path) as f:
     spec = json.load(f)
-  out = os.path.splitext(path)[0] + ".jsonl"
+  stem = os.path.splitext(path)[0]
+  out = f"{stem}.{','.join(only)}.jsonl" if only else f"{stem}.jsonl"
   if "--table" not in sys.argv:
     if os.path.exists(out):
       os.remove(out)
-    run(spec, out)
-  with open(out) as f:
-    rows = [json.loads(line) for line in f]
-  with open(os.path.splitext(path)[0] + ".md", "w") as f:
+    run(spec, out, only)
+  rows, seen = [], set()
+  pattern = glob.escape(stem)
+  for name in sorted(glob.glob(f"{pattern}.jsonl") + glob.glob(f"{pattern}.*.jsonl")):
+    with open(name) as f:
+      for line in f:
+        row = json.loads(line)
+        if row["branch"] == "switch" and row["branch"] in seen and "eval" in row:
+          continue  # each process runs the same prefix; its rows are kept once
+        rows.append(row)
+    seen.update(r["branch"] for r in rows)
+  with open(stem + ".md", "w") as f:
     f.write(table(spec, rows))
 
 

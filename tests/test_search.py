@@ -274,6 +274,20 @@ def test_regularized_mean_target_is_the_mean_of_pi_bar():
   assert np.mean(np.argmax(pi, -1) == np.argmax(reg_out.visits, -1)) > 0.9
 
 
+def test_policy_mean_target_keeps_the_search_and_targets_the_policy_mean():
+  """mean_target="policy" (the frozen control): the same tree, played child and sigma_TS; mu_TS
+  is the searching policy's mean at the root, whatever the visits say."""
+  base = REFERENCE_CONFIGS["all-edges-density-noise"]
+  roots = make_roots(5)
+  visits_out = run(base, roots)
+  frozen = run(dataclasses.replace(base, mean_target="policy"), roots)
+  for field in ("visits", "children_actions", "std", "action", "action_index"):
+    np.testing.assert_array_equal(getattr(visits_out, field), getattr(frozen, field))
+  policy_mean = np.asarray(np_policy(np.asarray(roots.obs))[0])
+  np.testing.assert_allclose(frozen.mean, policy_mean, rtol=1e-6, atol=1e-7)
+  assert np.abs(visits_out.mean - policy_mean).max() > 1e-3  # Eq. (3)'s target is elsewhere
+
+
 @pytest.mark.parametrize("step", [0.02, 0.5])
 def test_bounded_sigma_target_is_the_unbiased_spread_within_a_step_of_the_policy_std(step):
   """sigma_target="bounded": the same search and mu_TS as "unbiased", and sigma_TS that spread

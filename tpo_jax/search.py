@@ -464,6 +464,8 @@ def search(
     else:
       baseline_weights = jnp.full(actions.shape[:-1], 1.0 / actions.shape[-2])
     mean = tree_lib.baselined_mean(mean, actions, baseline_weights, policy_mean)
+  if config.mean_target == "policy":  # the control: no search in the mean's target
+    mean = policy_mean
   if config.clip_mean:  # the box's edge, not past it: no return reaches a mean beyond it
     mean = jnp.clip(mean, -1.0, 1.0)
   if config.sigma_target == "policy":  # sigma_TS := the std of the policy that searched

@@ -19,7 +19,7 @@ STORAGES = ("edges", "nodes")
 TEMPERATURE_MODES = ("threshold", "softmax", "greedy")
 Q_TRANSFORMS = ("none", "minmax")  # tree.Q_TRANSFORM_FNS implements each
 SIGMA_TARGETS = ("visits", "smoothed", "unbiased", "policy", "bounded")  # tree.root_statistics
-MEAN_TARGETS = ("visits", "regularized")  # Eq. (3)'s weights, or tree.regularized_policy
+MEAN_TARGETS = ("visits", "regularized", "policy")  # Eq. (3), tree.regularized_policy, or mu itself
 TARGET_BASELINES = ("none", "uniform", "priors")  # tree.baselined_mean
 
 
@@ -94,7 +94,9 @@ class SearchConfig:
   mean_target: str = setting(
     "visits",
     "weights of mu_TS over the root's children: visits (Eq. 3) or regularized (the policy the"
-    " visits approximate, Grill et al. 2020; docs/fidelity.md)",
+    " visits approximate, Grill et al. 2020); policy: mu_TS is the searching policy's own mean, a"
+    " control that keeps the search's play and sigma_TS and takes the search out of the mean's"
+    " target (docs/fidelity.md)",
     one_of(MEAN_TARGETS),
   )
   target_baseline: str = setting(
