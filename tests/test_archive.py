@@ -1,8 +1,10 @@
 """A run packed into bounded parts, unpacked elsewhere and resumed: the loop that carries long
 GPU runs across short device calls (benchmarks/gpu_run.sh), checked on CPU with `point`."""
 
+import functools
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -47,20 +49,24 @@ def test_unpack_refuses_a_missing_or_damaged_part_before_writing(tmp_path):
   assert not (tmp_path / "elsewhere").exists()
 
 
-def _gpu_run(tmp_path, call, *flags):
+def _gpu_run(tmp_path, call, *flags, cwd=ROOT):
+  """One device call of benchmarks/gpu_run.sh, on CPU. Outside the repository (`cwd`, a clone)
+  it finds the run's parts where a clone has them, experiments/inflight/loop/."""
   out = tmp_path / f"out{call}"
   env = {
     **os.environ,
     "NO_WHEELS": "1",
     "PYTHON": sys.executable,
+    "PYTHONPATH": ROOT,
     "OUT": str(out),
     "RUNS": str(tmp_path / f"runs{call}"),
-    "PARTS": str(tmp_path / f"carry{call}"),
     "JAX_PLATFORMS": "cpu",
   }
+  if cwd == ROOT:
+    env["PARTS"] = str(tmp_path / f"carry{call}")
   proc = subprocess.run(
-    ["bash", "benchmarks/gpu_run.sh", "loop", "300", *flags],
-    cwd=ROOT,
+    ["bash", os.path.join(ROOT, "benchmarks", "gpu_run.sh"), "loop", "300", *flags],
+    cwd=cwd,
     env=env,
     capture_output=True,
     text=True,
@@ -88,11 +94,23 @@ def test_a_run_continues_across_calls_bit_for_bit(tmp_path):
     "--checkpoint_every",
     "2",
   ]
-  # Call 1 trains 6 iterations; its parts are "carried" to call 2, which resumes on a fresh
-  # folder and extends the run to 12. The result must equal one uninterrupted 12-iteration run.
+  # Call 1 trains 6 iterations; its parts are committed as a run in flight
+  # (benchmarks/inflight.sh) in a repository, which is cloned afresh; call 2 runs in the clone,
+  # resumes on a fresh folder and extends the run to 12. The result must equal one
+  # uninterrupted 12-iteration run.
   out1 = _gpu_run(tmp_path, 1, *flags, "--total_steps", str(6 * 128))
-  os.rename(out1, tmp_path / "carry2")
-  _gpu_run(tmp_path, 2, "--total_steps", str(12 * 128))
+  repo, clone = tmp_path / "repo", tmp_path / "clone"
+  (repo / "benchmarks").mkdir(parents=True)
+  shutil.copy(os.path.join(ROOT, "benchmarks", "inflight.sh"), repo / "benchmarks")
+  git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-c", "init.defaultBranch=main"]
+  run = functools.partial(subprocess.run, check=True, capture_output=True, text=True)
+  run([*git, "init", "-q", str(repo)])
+  env = {**os.environ, "PYTHON": sys.executable, "PYTHONPATH": ROOT}
+  run(["bash", "benchmarks/inflight.sh", "loop", str(out1)], cwd=repo, env=env)
+  run([*git, "commit", "-qm", "loop: slice 1"], cwd=repo)
+  run([*git, "clone", "-q", str(repo), str(clone)])
+  assert (clone / "experiments" / "inflight" / "loop" / "loop.manifest.json").exists()
+  _gpu_run(tmp_path, 2, "--total_steps", str(12 * 128), cwd=clone)
   _gpu_run(tmp_path, 3, *flags, "--total_steps", str(12 * 128))
   resumed = _rows(tmp_path / "runs2" / "loop" / "metrics.jsonl")
   straight = _rows(tmp_path / "runs3" / "loop" / "metrics.jsonl")
