@@ -15,19 +15,23 @@ key, default 99; every branch is evaluated on the same episodes), `eval_sigma` (
 policy's mean plus N(0, eval_sigma^2) noise: every branch at one common exploration level, so a
 branch's return is not its own sigma's), `eval_every` (evaluate inside the branches too, every
 this many iterations, for curves), `keys` (more logged metrics). Run with `--only a,b` to run
-only these branches (two processes on two cores; rows go to `<spec>.<a,b>.jsonl`), and with
-`--table` to rebuild the table from every jsonl of the spec.
+only these branches (two processes on two cores; rows go to `<spec>.<a,b>.jsonl`; `--only
+switch` runs the prefix alone), and with `--table` to rebuild the table from every jsonl of the
+spec. The PPO prefix is saved under .cache/prefix/ and read back by any spec that shares its env,
+seeds, base settings, key and switch.
 """
 
 from __future__ import annotations
 
 import glob
+import hashlib
 import json
 import os
 import statistics
 import sys
 import time
 
+import flax.serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -35,6 +39,9 @@ import numpy as np
 from tpo_jax import agent, envs, rollout, train_step
 from tpo_jax import config as config_lib
 
+# Saved PPO prefixes (ignored by git): a spec's branches may run in several processes, or later.
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CACHE = os.path.join(ROOT, ".cache", "prefix")
 KEYS = (
   "train/return",
   "tpo/policy_std",
@@ -99,13 +106,27 @@ def run(spec: dict, out: str, only: list[str] | None = None) -> None:
   keys = jax.random.split(jax.random.PRNGKey(spec.get("key", 0)), seeds)
   state = jax.jit(jax.vmap(init_fn))(keys)
   start = time.time()
-  for it in range(switch):
-    state, metrics = step(state, jnp.asarray(False))
-    if it % 5 == 4:
-      log("switch", it, metrics)
+  # The prefix depends on these alone; specs (and processes) that share them share one PPO run.
+  ident = json.dumps([env_name, seeds, base, spec.get("key", 0), switch], sort_keys=True)
+  cache = os.path.join(CACHE, hashlib.sha256(ident.encode()).hexdigest()[:16] + ".msgpack")
+  if os.path.exists(cache):
+    with open(cache, "rb") as f:
+      state, metrics = flax.serialization.from_bytes((state, None), f.read())
+    print(f"PPO prefix: read from {cache}", flush=True)
+  else:
+    for it in range(switch):
+      state, metrics = step(state, jnp.asarray(False))
+      if it % 5 == 4:
+        log("switch", it, metrics)
+    os.makedirs(CACHE, exist_ok=True)
+    with open(cache + ".tmp", "wb") as f:
+      f.write(flax.serialization.to_bytes((state, dict(metrics))))
+    os.replace(cache + ".tmp", cache)
+    print(f"PPO prefix: {switch} iterations in {time.time() - start:.0f} s", flush=True)
   log("switch", switch - 1, metrics, evaluate(state))
-  print(f"PPO prefix: {switch} iterations in {time.time() - start:.0f} s", flush=True)
   prefix = state
+  if only == ["switch"]:
+    return
   for name, overrides in spec["branches"].items():
     if only and name not in only:
       continue
