@@ -288,6 +288,22 @@ def test_policy_mean_target_keeps_the_search_and_targets_the_policy_mean():
   assert np.abs(visits_out.mean - policy_mean).max() > 1e-3  # Eq. (3)'s target is elsewhere
 
 
+def test_mean_step_keeps_mu_ts_within_its_trust_region_of_the_policy_mean():
+  """mean_step=e: the same search and sigma_TS; mu_TS is Eq. (3)'s target clipped, per
+  dimension, to the policy's mean +- e x its std. Both the clipped and the inside are reached."""
+  base = REFERENCE_CONFIGS["all-edges-density-noise"]
+  roots = make_roots(5)
+  free = run(base, roots)
+  bounded = run(dataclasses.replace(base, mean_step=0.1), roots)
+  for field in ("visits", "std", "action", "action_index"):
+    np.testing.assert_array_equal(getattr(free, field), getattr(bounded, field))
+  mean, std = (np.asarray(x) for x in np_policy(np.asarray(roots.obs)))
+  expected = mean + np.clip(np.asarray(free.mean) - mean, -0.1 * std, 0.1 * std)
+  np.testing.assert_allclose(bounded.mean, expected, rtol=1e-5, atol=1e-6)
+  outside = np.abs(np.asarray(free.mean) - mean) > 0.1 * std
+  assert outside.any() and (~outside).any()
+
+
 @pytest.mark.parametrize("step", [0.02, 0.5])
 def test_bounded_sigma_target_is_the_unbiased_spread_within_a_step_of_the_policy_std(step):
   """sigma_target="bounded": the same search and mu_TS as "unbiased", and sigma_TS that spread

@@ -466,6 +466,9 @@ def search(
     mean = tree_lib.baselined_mean(mean, actions, baseline_weights, policy_mean)
   if config.mean_target == "policy":  # the control: no search in the mean's target
     mean = policy_mean
+  if config.mean_step > 0:  # a trust region: mu_TS within mean_step stds of the policy's mean
+    bound = config.mean_step * policy_std
+    mean = policy_mean + jnp.clip(mean - policy_mean, -bound, bound)
   if config.clip_mean:  # the box's edge, not past it: no return reaches a mean beyond it
     mean = jnp.clip(mean, -1.0, 1.0)
   if config.sigma_target == "policy":  # sigma_TS := the std of the policy that searched

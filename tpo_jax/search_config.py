@@ -91,6 +91,13 @@ class SearchConfig:
     " 1 +- sigma_step of the policy's std (at most this change per iteration)",
     within(0, 1),
   )
+  mean_step: float = setting(
+    0.0,
+    "a trust region on mu_TS: its distance from the policy's mean at most mean_step policy"
+    " stds per dimension (0: unbounded, the paper), so a target without signal moves the mean"
+    " by at most that per iteration",
+    at_least(0),
+  )
   mean_target: str = setting(
     "visits",
     "weights of mu_TS over the root's children: visits (Eq. 3) or regularized (the policy the"
