@@ -27,11 +27,11 @@ import glob
 import hashlib
 import json
 import os
+import pickle
 import statistics
 import sys
 import time
 
-import flax.serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -108,10 +108,10 @@ def run(spec: dict, out: str, only: list[str] | None = None) -> None:
   start = time.time()
   # The prefix depends on these alone; specs (and processes) that share them share one PPO run.
   ident = json.dumps([env_name, seeds, base, spec.get("key", 0), switch], sort_keys=True)
-  cache = os.path.join(CACHE, hashlib.sha256(ident.encode()).hexdigest()[:16] + ".msgpack")
+  cache = os.path.join(CACHE, hashlib.sha256(ident.encode()).hexdigest()[:16] + ".pkl")
   if os.path.exists(cache):
     with open(cache, "rb") as f:
-      state, metrics = flax.serialization.from_bytes((state, None), f.read())
+      state, metrics = pickle.load(f)
     print(f"PPO prefix: read from {cache}", flush=True)
   else:
     for it in range(switch):
@@ -120,7 +120,7 @@ def run(spec: dict, out: str, only: list[str] | None = None) -> None:
         log("switch", it, metrics)
     os.makedirs(CACHE, exist_ok=True)
     with open(cache + ".tmp", "wb") as f:
-      f.write(flax.serialization.to_bytes((state, dict(metrics))))
+      pickle.dump(jax.device_get((state, metrics)), f)
     os.replace(cache + ".tmp", cache)
     print(f"PPO prefix: {switch} iterations in {time.time() - start:.0f} s", flush=True)
   log("switch", switch - 1, metrics, evaluate(state))
