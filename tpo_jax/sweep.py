@@ -43,6 +43,7 @@ from tpo_jax import cli
 from tpo_jax import config as config_lib
 from tpo_jax import envs as envs_lib
 from tpo_jax import report as report_lib
+from tpo_jax import results_index as index_lib
 from tpo_jax import run_dir as run_dir_lib
 from tpo_jax import train as train_lib
 from tpo_jax.search_config import SearchConfig
@@ -57,6 +58,7 @@ SPEC_KEYS = (
   "overrides",
   "axes",
   "vmap_seeds",
+  "out",
 )
 # Fields the sweep itself sets, or that only the spec's own keys may set.
 _RESERVED = {
@@ -127,6 +129,8 @@ class Spec:
   vmap_seeds: bool = False
   description: str = ""
   small: bool = False
+  # The results folder, relative to the repository root ("": experiments/results/<name>).
+  out: str = ""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -223,6 +227,9 @@ def parse_spec(data: Any, source: str = "spec") -> Spec:
   vmap_seeds = data.get("vmap_seeds", False)
   if not isinstance(vmap_seeds, bool):
     _fail(f"vmap_seeds in {source} must be true or false, got {vmap_seeds!r}")
+  out = data.get("out", "")
+  if not isinstance(out, str) or os.path.isabs(out):
+    _fail(f"out in {source} must be a folder relative to the repository root, got {out!r}")
   return Spec(
     name=name,
     envs=tuple(envs),
@@ -233,11 +240,20 @@ def parse_spec(data: Any, source: str = "spec") -> Spec:
     axes={k: tuple(v) for k, v in axes.items()},
     vmap_seeds=vmap_seeds,
     description=data.get("description", ""),
+    out=out,
   )
 
 
 def load_spec(path: str) -> Spec:
   return parse_spec(config_lib.load_file(path), f"spec {path}")
+
+
+def default_out(spec: Spec) -> str:
+  """Where a spec's results go without --out: its `out` (every spec in experiments/ names one, in
+  the group of experiments/results/ it belongs to), else experiments/results/<name>; `-small`
+  appended for --small."""
+  out = spec.out or os.path.join("experiments", "results", spec.name)
+  return out + ("-small" if spec.small else "")
 
 
 def apply_cli(
@@ -366,6 +382,26 @@ def _check_record(run: Run) -> None:
       f"{run.run_dir} holds a different run ({k}: {old.get(k)!r} there, {new.get(k)!r} "
       f"now); pass another --out or remove that folder"
     )
+
+
+def _typed(field: str, value: Any) -> Any:
+  """`value` as the Config field's type, in JSON's form: 2 for "2", true for "true", [64, 64]."""
+  return _normalised({"v": config_lib.coerce(field, value)})["v"]
+
+
+def sweep_record(spec: Spec, out: str) -> dict:
+  """sweep.json: the spec as run (--envs, --seeds and --set applied), its overrides and axis
+  values typed as their Config fields (the command line's strings coerced), `out` relative to
+  where the sweep ran (the repository root, for make), and what it ran on and when: `ran`
+  (date, commit), `machine` and `defaults_of` (`results_index.DEFAULTS_HISTORY`)."""
+  device = jax.devices()[0]
+  return {
+    **dataclasses.asdict(spec),
+    "overrides": {k: _typed(k, v) for k, v in spec.overrides.items()},
+    "axes": {k: [_typed(k, v) for v in values] for k, values in spec.axes.items()},
+    "out": os.path.relpath(out),
+    **index_lib.provenance(device.device_kind, jax.device_count()),
+  }
 
 
 def _write_record(run: Run, spec_name: str) -> None:
@@ -536,7 +572,7 @@ def run_sweep(
     return [(run, "planned") for run in runs]
   os.makedirs(out, exist_ok=True)
   with open(os.path.join(out, "sweep.json"), "w") as f:
-    json.dump({**dataclasses.asdict(spec), "out": os.path.abspath(out)}, f, indent=2)
+    json.dump(sweep_record(spec, out), f, indent=2)
   results = []
   for i, run in enumerate(runs):
     head = f"[{i + 1}/{len(runs)}] {run.env} {run.label} seed {','.join(map(str, run.seeds))}"
@@ -573,7 +609,11 @@ def build_parser() -> argparse.ArgumentParser:
   sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
   r = sub.add_parser("run", help="run (or resume) every run of a spec's grid")
   r.add_argument("spec", help="a spec JSON file, e.g. experiments/table3.json")
-  r.add_argument("--out", default=None, help="results folder (default experiments/results/NAME)")
+  r.add_argument(
+    "--out",
+    default=None,
+    help="results folder (default: the spec's out, else experiments/results/NAME)",
+  )
   r.add_argument("--small", action="store_true", help="smoke-preset sizes: minutes on CPU")
   r.add_argument("--dry-run", action="store_true", help="print the plan and its cost only")
   r.add_argument("--envs", default=None, help="comma-separated envs, replacing the spec's")
@@ -605,9 +645,7 @@ def main(argv: list[str] | None = None) -> int:
         report_lib.write_report(results)
       return 0
     spec = apply_cli(load_spec(args.spec), args.envs, args.seeds, args.set, args.small)
-    out = args.out or os.path.join(
-      "experiments", "results", spec.name + ("-small" if spec.small else "")
-    )
+    out = args.out or default_out(spec)
     if not args.dry_run:
       cli.enable_compilation_cache()
       cli.silence_import_noise(import_mujoco=any(e in envs_lib.MJX_ENVS for e in spec.envs))
