@@ -14,7 +14,9 @@ MODE    ?= $(if $(RESTORE),tpo)
 ARGS    ?=
 PORT    ?= 6006
 SPEC    ?= experiments/table3.json
-RESULTS ?= $(wildcard experiments/results/*)
+# Every sweep's results folder (the ones with a sweep.json), in experiments/results/'s groups.
+RESULTS ?= $(patsubst %/sweep.json,%,$(wildcard $(addsuffix sweep.json,experiments/results/*/ \
+  experiments/results/*/*/ experiments/results/*/*/*/)))
 
 .PHONY: train test test-all lint format eval sweep report tensorboard bench-ppo bench-search bench-scale clean
 

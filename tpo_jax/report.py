@@ -1,6 +1,6 @@
 """A sweep's figures and tables, from its saved results alone: nothing is rerun.
 
-    python -m tpo_jax.sweep report experiments/results/table3      (make report: every sweep)
+    python -m tpo_jax.sweep report experiments/results/mujoco/table3      (make report: every sweep)
 
 Reads every `run.json` under the results folder (with the run's metrics.jsonl and
 final_metrics.json beside it) and writes into `<results>/report/`:

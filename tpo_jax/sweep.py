@@ -2,7 +2,7 @@
 
     python -m tpo_jax.sweep run experiments/fig4_num_actions.json --dry-run
     python -m tpo_jax.sweep run experiments/table3.json --small --envs point --seeds 0,1
-    python -m tpo_jax.sweep report experiments/results/table3
+    python -m tpo_jax.sweep report experiments/results/mujoco/table3
 
 A spec (`experiments/*.json`) is a grid: envs x axis values x seeds. Every grid point is one run
 of `train.py` in mode pair (PPO to the full budget, TPO branched from its checkpoint at ρ·N), tpo
