@@ -18,7 +18,7 @@ SPEC    ?= experiments/table3.json
 RESULTS ?= $(patsubst %/sweep.json,%,$(wildcard $(addsuffix sweep.json,experiments/results/*/ \
   experiments/results/*/*/ experiments/results/*/*/*/)))
 
-.PHONY: train test test-all lint format eval sweep report tensorboard bench-ppo bench-search bench-scale clean
+.PHONY: train test test-all lint format eval sweep report index tensorboard bench-ppo bench-search bench-scale clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -64,6 +64,10 @@ sweep: $(STAMP)
 
 report: $(STAMP)
 	$(BIN)/python -m tpo_jax.sweep report $(RESULTS)
+
+# experiments/results/INDEX.md from the results folders (tests/test_results_index.py checks it).
+index: $(STAMP)
+	$(BIN)/python -m tpo_jax.results_index
 
 bench-ppo: $(STAMP)
 	$(BIN)/python benchmarks/bench_ppo.py --env $(or $(ENV),ant) $(ARGS)

@@ -40,8 +40,8 @@ GROUPS = {
     " `superseded/`: the same suites with the defaults of their day, since replaced."
   ),
   "ablations": (
-    "One or two settings changed against the proving ground's defaults of their day (the"
-    " overrides column), on the suites' seed sets; every PPO branch is the default's bit for bit."
+    "A few settings changed against the proving ground's defaults of their day (the overrides"
+    " column), on the suites' seed sets: the variants that were measured against them."
   ),
   "mujoco": (
     "The paper's MuJoCo tasks on MJX (hopper): pairs, probes from a switch checkpoint, and PPO"
@@ -117,13 +117,14 @@ def _change(commit: str) -> DefaultsChange | None:
   return next((c for c in DEFAULTS_HISTORY if c.commit == commit), None)
 
 
-def superseded_by(defaults_of: str) -> DefaultsChange | None:
-  """The first change of a default after `defaults_of`; None for the current defaults."""
+def superseded_by(defaults_of: str, envs=()) -> DefaultsChange | None:
+  """The first change of a default after `defaults_of` that acts on `envs` (a change to one env's
+  diff acts on that env alone; no envs: any change); None for the current defaults."""
   commits = [c.commit for c in DEFAULTS_HISTORY]
   if defaults_of not in commits:
     return None
   later = DEFAULTS_HISTORY[commits.index(defaults_of) + 1 :]
-  return later[0] if later else None
+  return next((c for c in later if not envs or not c.env or c.env in envs), None)
 
 
 def day_overrides(defaults_of: str, env: str) -> dict[str, Any]:
@@ -234,10 +235,13 @@ def folders(repo: str = REPO, tracked: bool = True) -> list[str]:
   found = set()
   for path in paths:
     parts = path.split(os.sep)
-    depth = 3 if len(parts) > 2 and parts[0] in GROUPS and parts[1] == SUPERSEDED else 2
     if parts[0] not in GROUPS:
       depth = 1
-    if len(parts) > depth:  # a file inside a folder, not beside it
+    elif len(parts) > 2 and parts[1] == SUPERSEDED:
+      depth = 3
+    else:
+      depth = 2
+    if len(parts) > depth:  # a file inside a folder, not one beside the folders (INDEX.md)
       found.add(os.path.join(*parts[:depth]))
   return sorted(f for f in found if not f.endswith("-small"))
 
@@ -336,12 +340,13 @@ def differences(run: RunInfo, spec: dict | None, defaults_of: str) -> dict[str, 
   }
 
 
-def reproduced_by(run: RunInfo, all_specs: dict[str, dict]) -> str | None:
-  """The spec that would run `run` again with today's defaults (evaluation settings aside)."""
+def reproduced_by(run: RunInfo, all_specs: dict[str, dict], defaults_of: str = "") -> str | None:
+  """The spec whose run of `run`'s env is `run` (evaluation settings aside) with the defaults of
+  `defaults_of` (today's by default): a spec in experiments/ that runs it again."""
   for spec in all_specs.values():
     if run.env not in spec["envs"] or spec.get("mode", "pair") != run.mode:
       continue
-    diff = differences(run, spec, current_defaults())
+    diff = differences(run, spec, defaults_of or current_defaults())
     if diff is not None and set(diff) <= EVAL_ONLY:
       return spec["_path"]
   return None
@@ -436,27 +441,57 @@ def machine_cell(entry: Entry) -> str:
 
 
 def landed_cells(entry: Entry) -> tuple[str, str]:
-  """The date and commit the results landed (`landed`), else when the sweep ran (`ran`)."""
+  """The date and commit the results landed (`landed`, from `first_landed` where they landed over
+  several commits), else when the sweep ran (`ran`)."""
   landed, ran = entry.meta.get("landed"), entry.meta.get("ran")
   if landed:
+    first = entry.meta.get("first_landed")  # results that landed over several commits
+    if first and first["date"] == landed["date"]:
+      return landed["date"], f"{first['commit']} to {landed['commit']}"
+    if first:
+      return f"{first['date']} to {landed['date']}", f"{first['commit']} to {landed['commit']}"
     return landed.get("date", "?"), landed.get("commit", "?")
   if ran:
     return f"{ran.get('date', '?')} (ran)", ran.get("commit") or "?"
   return "?", "?"
 
 
-def status_cell(entry: Entry, all_specs: dict[str, dict]) -> str:
+def is_superseded(entry: Entry) -> bool:
+  return SUPERSEDED in entry.path.split(os.sep)
+
+
+def current_runs(entries: list[Entry], all_specs: dict[str, dict]) -> dict[tuple, list[str]]:
+  """(spec, env, seeds) -> the folders outside superseded/ holding that spec's run with today's
+  defaults."""
+  out: dict[tuple, list[str]] = {}
+  for entry in entries:
+    if entry.sweep and not is_superseded(entry):
+      for run in entry.runs:
+        spec = reproduced_by(run, all_specs)
+        if spec and entry.path not in out.setdefault((spec, run.env, run.seeds), []):
+          out[(spec, run.env, run.seeds)].append(entry.path)
+  return out
+
+
+def status_cell(entry: Entry, all_specs: dict[str, dict], today: dict[tuple, list[str]]) -> str:
+  """current (the specs that run it again), superseded (and the folders holding the same runs
+  with today's defaults), ablation, or runs of train.py."""
   defaults_of = entry.meta.get("defaults_of", "")
-  later = superseded_by(defaults_of)
-  if SUPERSEDED in entry.path.split(os.sep):
+  later = superseded_by(defaults_of, {r.env for r in entry.runs})
+  if is_superseded(entry):
     by = entry.meta.get("superseded_by") or (later.commit if later else "?")
-    return f"**superseded** by {by}"
+    found = []
+    for run in entry.runs:
+      key = (reproduced_by(run, all_specs, defaults_of), run.env, run.seeds)
+      found += [p for p in today.get(key, []) if p not in found]
+    now = ", ".join(f"`{p}/`" for p in found) or "not run with them"
+    return f"**superseded** by {by}; today's defaults: {now}"
   if not entry.sweep:
-    return "runs" + (f" (defaults superseded by {later.commit})" if later else "")
+    return "runs" + (f" (defaults since changed: {later.commit})" if later else "")
   reproducing = {reproduced_by(r, all_specs) for r in entry.runs}
   if entry.runs and None not in reproducing:
-    return "current: " + ", ".join(f"`{p}`" for p in sorted(reproducing))
-  return "ablation" + (f" (defaults superseded by {later.commit})" if later else "")
+    return "**current**: " + ", ".join(f"`{p}`" for p in sorted(reproducing))
+  return "ablation" + (f" (defaults since changed: {later.commit})" if later else "")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -527,7 +562,7 @@ def _cell(text: str) -> str:
   return text.replace("|", "\\|").replace("\n", " ")
 
 
-def row(entry: Entry, all_specs: dict[str, dict], cited: list[str]) -> list[str]:
+def row(entry: Entry, all_specs: dict[str, dict], cited: list[str], today: dict) -> list[str]:
   date, commit = landed_cells(entry)
   return [
     f"[`{entry.path}/`]({entry.path}/)",
@@ -540,7 +575,7 @@ def row(entry: Entry, all_specs: dict[str, dict], cited: list[str]) -> list[str]
     date,
     commit,
     "; ".join(cited) or "—",
-    status_cell(entry, all_specs),
+    status_cell(entry, all_specs, today),
   ]
 
 
@@ -563,14 +598,17 @@ def render(repo: str = REPO, tracked: bool = True) -> str:
     " hand.",
     "",
     "Overrides: every setting of a folder's runs that differs from its spec as the spec reads now,"
-    " with the defaults of the folder's day (a run's folder and seeds aside). Status: **current**"
-    " where a spec in `experiments/` runs every run of the folder again with today's defaults"
-    " (evaluation settings aside: "
+    " taken with the defaults of the folder's day (a run's folder and seeds aside; `none`: the"
+    " spec's run). Status: **current** where a spec in `experiments/` runs every run of the folder"
+    " again with today's defaults (evaluation settings aside: "
     + ", ".join(f"`{k}`" for k in sorted(EVAL_ONLY))
-    + "); **superseded** for the runs of defaults since replaced, kept in each group's"
-    " `superseded/` folder; an ablation for any other sweep. Date and commit: where the folder's"
-    " present results landed in git (or, for a sweep run since the sweep records it, when and at"
-    " which commit it ran).",
+    + "); **superseded** for a spec's runs with defaults since replaced (each group's"
+    " `superseded/` folder), beside the folders that hold the same runs with today's defaults;"
+    " ablation for any other sweep, and runs for a folder of train.py runs that its README.md"
+    " describes, each with the change of defaults since. Machine: the device of its runs, and the"
+    " CPU and its cores where the commit or the write-up that landed them names them. Date and"
+    " commit: where the folder's results landed in git (first to last where they landed in"
+    " several commits), or when and at which commit a sweep ran, as the sweep records it now.",
     "",
     "## Groups",
     "",
@@ -606,9 +644,14 @@ def render(repo: str = REPO, tracked: bool = True) -> str:
       ],
     ),
   ]
-  sections = [(g, f"`{g}/`") for g in GROUPS] + [("", "Outside the groups")]
-  for group, title in sections:
-    rows = [row(e, all_specs, cited[e.path]) for e in entries if e.group == group]
+  today = current_runs(entries, all_specs)
+  sections = [(g, s, f"`{g}/{SUPERSEDED}/`" if s else f"`{g}/`") for g in GROUPS for s in (0, 1)]
+  for group, superseded, title in [*sections, ("", False, "Outside the groups")]:
+    rows = [
+      row(e, all_specs, cited[e.path], today)
+      for e in entries
+      if e.group == group and is_superseded(e) == bool(superseded)
+    ]
     if rows:
       lines += ["", f"## {title} ({len(rows)} folders)", "", *_table(COLUMNS, rows)]
   return "\n".join(lines) + "\n"

@@ -395,13 +395,15 @@ def sweep_record(spec: Spec, out: str) -> dict:
   where the sweep ran (the repository root, for make), and what it ran on and when: `ran`
   (date, commit), `machine` and `defaults_of` (`results_index.DEFAULTS_HISTORY`)."""
   device = jax.devices()[0]
-  return {
-    **dataclasses.asdict(spec),
-    "overrides": {k: _typed(k, v) for k, v in spec.overrides.items()},
-    "axes": {k: [_typed(k, v) for v in values] for k, values in spec.axes.items()},
-    "out": os.path.relpath(out),
-    **index_lib.provenance(device.device_kind, jax.device_count()),
-  }
+  return _normalised(
+    {
+      **dataclasses.asdict(spec),
+      "overrides": {k: _typed(k, v) for k, v in spec.overrides.items()},
+      "axes": {k: [_typed(k, v) for v in values] for k, values in spec.axes.items()},
+      "out": os.path.relpath(out),
+      **index_lib.provenance(device.device_kind, jax.device_count()),
+    }
+  )
 
 
 def _write_record(run: Run, spec_name: str) -> None:
