@@ -4,6 +4,7 @@ import dataclasses
 import glob
 import json
 import os
+import re
 
 import pytest
 
@@ -186,7 +187,7 @@ def test_help_gives_each_flag_its_meaning_and_shows_presets_envs_and_modes():
   flat = " ".join(parser.format_help().split())
   for words in (
     "smoke a whole run in a minute on CPU",
-    "fast many envs for GPU throughput",
+    "fast GPU throughput: 50M steps per seed, many envs",
     "ant, cartpole_swingup, halfcheetah, hopper, humanoid, inverted_double_pendulum, reacher, "
     "swimmer, walker2d, "
     "mountaincar, pendulum, point",
@@ -194,6 +195,43 @@ def test_help_gives_each_flag_its_meaning_and_shows_presets_envs_and_modes():
     "only these may change: total_steps",
   ):
     assert words in flat, words
+
+
+def test_help_names_each_symbol_once():
+  """A meaning that starts with its symbol is not prefixed again ("rho: rho: ...", "c2: c2,")."""
+  parser = train_cli.build_parser()
+  for action in parser._actions:
+    text = action.help or ""
+    assert not re.match(r"([\w']+(?: [\w']+)?)[:,] \1\b", text), (action.dest, text)
+  helps = {a.dest: a.help for a in parser._actions}
+  assert helps["switch_ratio"].startswith("rho: the first rho*N iterations")
+  assert helps["sigma_coef"].startswith("c2, weight of the sigma term")
+  assert helps["value_coef"].startswith("c1 = c3, weight of the value loss")
+  assert helps["num_simulations"].startswith("S: simulations per decision")
+
+
+@pytest.mark.parametrize(
+  "flags, value",
+  [
+    ([], False),
+    (["--mean_child"], True),
+    (["--mean_child", "true"], True),
+    (["--mean_child=1"], True),
+    (["--mean_child", "false"], False),
+    (["--mean_child", "--no-mean_child"], False),
+    (["--no-mean_child", "--mean_child"], True),
+  ],
+)
+def test_boolean_fields_are_switches(flags, value):
+  """`--mean_child` alone is true, `--no-mean_child` false; `--mean_child BOOL` still parses."""
+  _, c = train_cli.parse(["--env", "point", *flags, "--seed", "3"])
+  assert c.search.mean_child is value and c.seed == 3
+  _, c = train_cli.parse(["--env", "point", "--no-normalize_rewards", "--anneal_learning_rate"])
+  assert (c.normalize_rewards, c.anneal_learning_rate) == (False, True)
+  with pytest.raises(config.ConfigError, match="--no-mean_child takes no value"):
+    train_cli.parse(["--env", "point", "--no-mean_child", "true"])
+  flat = " ".join(train_cli.build_parser().format_help().split())
+  assert "--mean_child [BOOL], --no-mean_child child 0 of every node" in flat
 
 
 def test_config_file_and_env_flag_must_agree(tmp_path):

@@ -40,8 +40,24 @@ def _is_number(text: str) -> bool:
   return True
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+  """argparse's, with a boolean field's switch shown as `--name [BOOL], --no-name`."""
+
+  def _format_action_invocation(self, action):
+    if isinstance(action, _Switch):
+      on = [s for s in action.option_strings if not s.startswith("--no-")]
+      off = [s for s in action.option_strings if s.startswith("--no-")]
+      return ", ".join([*(f"{s} [{action.metavar}]" for s in on), *off])
+    return super()._format_action_invocation(action)
+
+
 class Parser(argparse.ArgumentParser):
-  """One-line errors (ConfigError), and negative numbers accepted as option values."""
+  """One-line errors (ConfigError), negative numbers accepted as option values, and
+  `HelpFormatter` unless another is given."""
+
+  def __init__(self, *args, **kwargs):
+    kwargs.setdefault("formatter_class", HelpFormatter)
+    super().__init__(*args, **kwargs)
 
   def error(self, message):  # one line, not argparse's usage block
     raise config_lib.ConfigError(f"{message} (see --help)")
@@ -110,12 +126,43 @@ def field_help(name: str) -> str:
   ]
   if per_env:
     values.append(f"own value for {', '.join(per_env)}")
-  return f"{meaning} ({'; '.join(values)})".replace("%", "%%")
+  return f"{meaning} ({'; '.join(values)})"
 
 
 def _metavar(name: str) -> str:
   kind = type(config_lib.FIELDS[name].default)
   return {bool: "BOOL", int: "INT", float: "FLOAT", tuple: "INTS"}.get(kind, "TEXT")
+
+
+class _Switch(argparse.Action):
+  """A boolean field's flag: `--name` (true), `--name true|false` or `--no-name` (false); the
+  namespace holds the string "true" or "false" (or None: not given), as a `--name VALUE` does."""
+
+  def __init__(self, option_strings, dest, **kwargs):
+    super().__init__(option_strings, dest, nargs="?", const=None, **kwargs)
+
+  def __call__(self, parser, namespace, values, option_string=None):
+    if option_string and option_string.startswith("--no-"):
+      if values is not None:
+        parser.error(f"{option_string} takes no value (it means {self.dest} false)")
+      values = "false"
+    setattr(namespace, self.dest, "true" if values is None else values)
+
+
+def add_field_flag(group, name: str, help_text: str, aliases: tuple[str, ...] = ()) -> None:
+  """`--<name> VALUE` for the field `name` (default None: not given); a boolean field is a switch
+  (`_Switch`: `--name`, `--name BOOL`, `--no-name`)."""
+  flags = [f"--{name}", *aliases]
+  if type(config_lib.FIELDS[name].default) is bool:
+    flags.append(f"--no-{name}")
+  group.add_argument(
+    *flags,
+    dest=name,
+    default=None,
+    metavar=_metavar(name),
+    help=help_text.replace("%", "%%"),
+    **({"action": _Switch} if _metavar(name) == "BOOL" else {}),
+  )
 
 
 def add_config_flags(parser: argparse.ArgumentParser, skip: tuple[str, ...] = ()) -> None:
@@ -124,10 +171,8 @@ def add_config_flags(parser: argparse.ArgumentParser, skip: tuple[str, ...] = ()
   for name in config_lib.FIELDS:
     if name in skip:
       continue
-    flags = [f"--{name}"] + (["--lr"] if name == "learning_rate" else [])
-    group.add_argument(
-      *flags, dest=name, default=None, metavar=_metavar(name), help=field_help(name)
-    )
+    aliases = ("--lr",) if name == "learning_rate" else ()
+    add_field_flag(group, name, field_help(name), aliases)
 
 
 def add_search_flags(
@@ -145,11 +190,9 @@ def add_search_flags(
   for field in dataclasses.fields(SearchConfig):
     if field.name in skip:
       continue
-    flags = [f"--{field.name}", *(aliases or {}).get(field.name, ())]
     given = f" (default {_show(defaults[field.name])})" if field.name in defaults else ""
-    text = f"{settings.meaning(field)}{given}".replace("%", "%%")
-    group.add_argument(
-      *flags, dest=field.name, default=None, metavar=_metavar(field.name), help=text
+    add_field_flag(
+      group, field.name, f"{settings.meaning(field)}{given}", (aliases or {}).get(field.name, ())
     )
 
 
@@ -161,12 +204,17 @@ def search_overrides(args: argparse.Namespace, defaults: dict[str, str]) -> dict
   return {n: config_lib.coerce(n, v) for n, v in {**defaults, **given}.items()}
 
 
+def fast_steps() -> str:
+  """The fast preset's budget in words ("50M"): a run 12x the paper's, meant for a GPU."""
+  return f"{config_lib.PRESETS['fast']['total_steps'] / 1e6:g}M"
+
+
 def presets_text() -> str:
   """The presets and what each changes, for --help."""
   lines = ["presets (each changes the paper base, Table 2):"]
   notes = {
     "paper": "the paper's Table 2: 4M steps, T = 2048 = 128 envs x 16 steps",
-    "fast": "many envs for GPU throughput",
+    "fast": f"GPU throughput: {fast_steps()} steps per seed, many envs",
     "smoke": "a whole run in a minute on CPU",
   }
   for name, diff in config_lib.PRESETS.items():

@@ -68,7 +68,12 @@ class Config:
     " first to 1/N of it at the last (CleanRL's anneal_lr; off: constant, the paper's)",
   )
   max_grad_norm: float = setting(0.5, "global gradient-norm clip", positive())
-  clip_eps: float = setting(0.2, "PPO's ratio clip epsilon", positive(), "PPO's epsilon")
+  clip_eps: float = setting(
+    0.2,
+    "clip of PPO's probability ratio (Eq. 7) and of the value update",
+    positive(),
+    "PPO's epsilon",
+  )
   gae_lambda: float = setting(0.95, "GAE lambda", within(0, 1))
   value_coef: float = setting(
     0.5,

@@ -10,6 +10,7 @@ Rules that tie two fields together stay in code beside the class.
 from __future__ import annotations
 
 import dataclasses
+import re
 from collections.abc import Callable
 from typing import Any
 
@@ -97,7 +98,10 @@ def check(obj: Any, error: Callable[[str], Exception]) -> None:
 
 
 def meaning(field: dataclasses.Field) -> str:
-  """`symbol: meaning, range` for --help (the field's own words; its name when it has none)."""
+  """`symbol: meaning, range` for --help (the field's own words; its name when it has none).
+  A meaning that starts with its symbol already ("rho: the first rho*N ...", "c2, weight ...")
+  is not prefixed again."""
   text = field.metadata.get("meaning") or field.name.replace("_", " ")
   symbol, rule = field.metadata.get("symbol"), field.metadata.get("rule")
-  return (f"{symbol}: " if symbol else "") + text + (f", {rule.text}" if rule else "")
+  named = symbol and not re.match(rf"{re.escape(symbol)}\b", text)
+  return (f"{symbol}: " if named else "") + text + (f", {rule.text}" if rule else "")

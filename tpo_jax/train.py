@@ -81,7 +81,6 @@ def build_parser() -> argparse.ArgumentParser:
     "[--resume] [--FIELD VALUE ...]",
     description="Trains PPO, then TPO (tree search policy optimisation), on one "
     "task. Every config field is a flag.",
-    formatter_class=argparse.RawDescriptionHelpFormatter,
     epilog=_EPILOG.format(
       presets=cli.presets_text(),
       resumable=", ".join(RESUMABLE),
