@@ -260,3 +260,29 @@ def test_the_documented_config_files_load_and_set_what_they_say(path):
   for field, value in json.load(open(path)).items():
     assert c.get(field) == value, field
   assert c != config.make("pendulum")
+
+
+def test_dry_run_checks_what_a_start_checks_and_makes_nothing(tmp_path, capsys):
+  """--dry-run prints the config and the plan, exits 0 and creates nothing; what a start would
+  refuse (a bad flag, an existing run without --resume, a missing --resume or --restore) it
+  refuses too, with the same one line."""
+  root = tmp_path / "runs"
+  argv = ["--env", "point", "--run_dir", str(root), "--name", "x", "--dry-run"]
+  assert train_cli.main(argv) == 0
+  out = capsys.readouterr().out.splitlines()
+  assert json.loads(out[0])["env"] == "point" and json.loads(out[0])["mode"] == "pair"
+  assert out[1].startswith("dry run: mode pair, point (preset paper), from the beginning: 40 it")
+  assert "PPO 40 + TPO 20 iterations" in out[1] and "not created" in out[1]
+  assert not root.exists()
+  for extra, words in (
+    (["--frobnicate", "1"], "unrecognized arguments: --frobnicate"),
+    (["--resume"], "--resume: run directory"),
+    (["--mode", "tpo", "--restore", str(tmp_path / "none")], "does not exist"),
+    (["--num_devices", "64"], "num_devices 64 is more than"),
+  ):
+    assert train_cli.main([*argv, *extra]) == 2
+    assert words in capsys.readouterr().err
+  (root / "x").mkdir(parents=True)
+  (root / "x" / "config.json").write_text("{}")
+  assert train_cli.main(argv) == 2
+  assert "already exists; continue it with --resume" in capsys.readouterr().err

@@ -342,3 +342,61 @@ def test_single_program_run_resumes_from_its_checkpoint(tmp_path):
   assert sweep.run_status(run) == "done"
   rows = report._rows(os.path.join(run.run_dir, "metrics.jsonl"))
   assert [r["env_steps"] for r in rows] == [64, 128, 192, 256]
+
+
+def _planned(argv, capsys):
+  """sweep.main(argv) as a dry run: (exit code, the plan's runs by sweep.plan, stdout)."""
+  captured = {}
+  real = sweep.run_sweep
+
+  def spy(spec, out, **kwargs):
+    captured["runs"] = sweep.plan(spec, out)
+    return real(spec, out, **kwargs)
+
+  sweep.run_sweep = spy
+  try:
+    rc = sweep.main(argv)
+  finally:
+    sweep.run_sweep = real
+  return rc, captured.get("runs"), capsys.readouterr()
+
+
+def test_config_file_and_field_flags_as_trains(tmp_path, capsys):
+  """--config FILE.json and --FIELD VALUE (booleans as switches) set what --set does: the file
+  first, then the flags, then --set; an axis takes the value alone; a field both as a flag and
+  as --set is refused."""
+  path = tmp_path / "c.json"
+  path.write_text(json.dumps({"replay_iterations": 0, "sigma_target": "policy", "seed": 3}))
+  spec = os.path.join(EXPERIMENTS, "fig4_num_actions.json")
+  base = ["run", spec, "--dry-run", "--out", str(tmp_path / "r"), "--envs", "point"]
+  rc, _, out = _planned([*base, "--config", str(path)], capsys)
+  assert rc == 2 and "'seed' cannot be an override" in out.err  # the spec's seeds set it
+  path.write_text(json.dumps({"replay_iterations": 0, "sigma_target": "policy", "num_actions": 2}))
+  argv = [*base, "--config", str(path), "--mean_child", "--no-normalize_rewards"]
+  rc, runs, _ = _planned([*argv, "--learning_rate", "1e-3", "--set", "replay_iterations=1"], capsys)
+  assert rc == 0 and {r.point for r in runs} == {(("num_actions", 2),)}
+  for c in (r.config for r in runs):
+    assert (c.replay_iterations, c.search.sigma_target, c.search.mean_child) == (1, "policy", True)
+    assert (c.normalize_rewards, c.learning_rate) == (False, 1e-3)
+  rc, runs, _ = _planned([*base, "--mode", "ppo", "--set", "num_actions=4"], capsys)
+  assert rc == 2  # num_actions is an axis of fig4 and acts in the TPO phase only
+  rc, runs, _ = _planned([*base, "--preset", "smoke", "--num_simulations", "4"], capsys)
+  assert rc == 0 and {(r.config.preset, r.config.search.num_simulations) for r in runs} == {
+    ("smoke", 4)
+  }
+  rc, _, out = _planned([*base, "--num_simulations", "8", "--set", "num_simulations=4"], capsys)
+  assert rc == 2 and "give num_simulations once" in out.err
+  assert not (tmp_path / "r").exists()
+
+
+def test_report_dry_run_lists_and_writes_nothing(tiny, tmp_path, capsys):
+  out, _ = tiny
+  before = _mtimes(out, "*")
+  assert sweep.main(["report", "--dry-run", out]) == 0
+  text = capsys.readouterr().out
+  assert "4 runs; rewrites its" in text and "1 results folders (4 runs)" in text
+  assert _mtimes(out, "*") == before
+  empty = tmp_path / "empty"
+  empty.mkdir()
+  assert sweep.main(["report", "--dry-run", out, str(empty)]) == 2  # as the report would
+  assert "no runs under" in capsys.readouterr().err

@@ -165,9 +165,13 @@ def add_field_flag(group, name: str, help_text: str, aliases: tuple[str, ...] = 
   )
 
 
-def add_config_flags(parser: argparse.ArgumentParser, skip: tuple[str, ...] = ()) -> None:
+def add_config_flags(
+  parser: argparse.ArgumentParser,
+  skip: tuple[str, ...] = (),
+  title: str = "config fields (override the preset; see tpo_jax/config.py)",
+) -> None:
   """One `--<field>` per setting (`config.FIELDS`; default None: not given), with its help."""
-  group = parser.add_argument_group("config fields (override the preset; see tpo_jax/config.py)")
+  group = parser.add_argument_group(title)
   for name in config_lib.FIELDS:
     if name in skip:
       continue

@@ -262,26 +262,30 @@ def apply_cli(
   seeds: str | None = None,
   sets: list[str] = (),
   small: bool = False,
+  fields: dict[str, Any] | None = None,
 ) -> Spec:
-  """The spec with --envs, --seeds, --small and --set field=value (an axis -> that value alone;
-  `preset`, `mode` and `vmap_seeds` set the spec's own keys)."""
+  """The spec with --envs, --seeds, --small, `fields` ({field: value}: the --config file's, then
+  the --FIELD flags') and --set field=value, in that order. A field that is an axis takes that
+  value alone; `preset`, `mode` and `vmap_seeds` set the spec's own keys."""
   changes: dict[str, Any] = {"small": small}
   if envs is not None:
     changes["envs"] = tuple(e.strip() for e in envs.split(",") if e.strip())
   if seeds is not None:
     changes["seeds"] = _seed_list(seeds, "--seeds")
   overrides, axes = dict(spec.overrides), dict(spec.axes)
+  given = list((fields or {}).items())
   for item in sets:
     field, eq, value = item.partition("=")
-    field = field.strip()
-    if not eq or not field:
+    if not eq or not field.strip():
       _fail(f"--set takes field=value, got {item!r}")
+    given.append((field.strip(), value))
+  for field, value in given:
     if field in ("preset", "mode"):
       changes[field] = value
     elif field == "vmap_seeds":
-      if value.lower() not in ("true", "false"):
+      if str(value).lower() not in ("true", "false"):
         _fail(f"--set vmap_seeds takes true or false, got {value!r}")
-      changes[field] = value.lower() == "true"
+      changes[field] = str(value).lower() == "true"
     elif field in axes:
       axes[field] = (value,)
     else:
@@ -620,12 +624,22 @@ def build_parser() -> argparse.ArgumentParser:
   r.add_argument("--dry-run", action="store_true", help="print the plan and its cost only")
   r.add_argument("--envs", default=None, help="comma-separated envs, replacing the spec's")
   r.add_argument("--seeds", default=None, help="e.g. 0,1,2 or 0-4, replacing the spec's")
+  r.add_argument("--preset", default=None, help="replacing the spec's preset")
+  r.add_argument("--mode", default=None, help="pair, tpo or ppo, replacing the spec's mode")
+  r.add_argument(
+    "--config",
+    default=None,
+    metavar="FILE.json",
+    help="JSON object of config fields, as train's --config (e.g. "
+    "experiments/configs/paper_literal.json); the flags and --set override it",
+  )
   r.add_argument(
     "--set",
     action="append",
     default=[],
     metavar="FIELD=VALUE",
-    help="override a config field (an axis: that value only); repeatable",
+    help="override a config field (an axis: that value only); repeatable; the same as --FIELD "
+    "VALUE below",
   )
   r.add_argument(
     "--no-progress",
@@ -633,9 +647,70 @@ def build_parser() -> argparse.ArgumentParser:
     help="no progress bar per run (default: one when stdout is a terminal)",
   )
   r.add_argument("--no-report", action="store_true", help="skip the report at the end")
+  cli.add_config_flags(
+    r,
+    skip=tuple(_RESERVED),
+    title="config fields (each overrides the spec's; an axis takes that value alone)",
+  )
   g = sub.add_parser("report", help="figures and tables from saved results, nothing rerun")
   g.add_argument("results", nargs="+", help="results folders of sweeps")
+  g.add_argument(
+    "--dry-run",
+    action="store_true",
+    help="list the report/ folders it would write, and what they hold now; writes nothing",
+  )
   return p
+
+
+def _fields(args: argparse.Namespace) -> dict[str, Any]:
+  """{field: value} of the --config file, then the --FIELD flags (a field given both as a flag
+  and as --set is refused: one value each)."""
+  fields = config_lib.load_file(args.config) if args.config else {}
+  flags = {n: getattr(args, n) for n in config_lib.FIELDS if getattr(args, n, None) is not None}
+  for item in args.set:
+    name = item.partition("=")[0].strip()
+    if name in flags:
+      _fail(f"--{name} and --set {item}: give {name} once")
+  for key in ("preset", "mode"):
+    if getattr(args, key) is not None:
+      flags[key] = getattr(args, key)
+  return {**fields, **flags}
+
+
+def report_plan(results: list[str], file=None) -> None:
+  """What `report` would write (--dry-run): each folder's runs and its report/ files now. Raises
+  ReportError where `report` would (a folder missing, or holding no run), after the list."""
+  file = file or sys.stdout
+  total_runs, replaced, refused = 0, 0, []
+  for folder in results:
+    if not os.path.isdir(folder):
+      raise report_lib.ReportError(f"results folder {folder} does not exist")
+    runs = 0
+    for _, dirs, files in os.walk(folder):
+      dirs[:] = [d for d in dirs if d not in ("report", "checkpoints", "tb")]  # as the report
+      runs += "run.json" in files
+    if not runs:
+      refused.append(folder)
+      print(f"  {folder}: no runs (no run.json): the report refuses it", file=file)
+      continue
+    report_dir = os.path.join(folder, "report")
+    old = sorted(os.listdir(report_dir)) if os.path.isdir(report_dir) else []
+    total_runs, replaced = total_runs + runs, replaced + len(old)
+    print(
+      f"  {report_dir}: {runs} runs; "
+      + (f"rewrites its {len(old)} files" if old else "a new folder"),
+      file=file,
+    )
+  print(
+    f"report: {len(results) - len(refused)} results folders ({total_runs} runs) -> their "
+    f"report/ folders, {replaced} existing files rewritten; nothing rerun",
+    file=file,
+  )
+  if refused:
+    raise report_lib.ReportError(
+      f"no runs under {refused[0]} (no run.json found)"
+      + (f", nor under {len(refused) - 1} more" if len(refused) > 1 else "")
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -643,10 +718,15 @@ def main(argv: list[str] | None = None) -> int:
   try:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     if args.command == "report":
+      if args.dry_run:
+        report_plan(args.results)
+        return 0
       for results in args.results:
         report_lib.write_report(results)
       return 0
-    spec = apply_cli(load_spec(args.spec), args.envs, args.seeds, args.set, args.small)
+    spec = apply_cli(
+      load_spec(args.spec), args.envs, args.seeds, args.set, args.small, _fields(args)
+    )
     out = args.out or default_out(spec)
     if not args.dry_run:
       cli.enable_compilation_cache()

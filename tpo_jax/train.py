@@ -124,6 +124,12 @@ def build_parser() -> argparse.ArgumentParser:
   )
   p.add_argument("--no-progress", action="store_true", help="no progress bar")
   p.add_argument(
+    "--dry-run",
+    action="store_true",
+    help="check everything a start checks (settings, --restore, --resume, the run folder, the "
+    "devices) and print the config, the plan and its cost; nothing is created or compiled",
+  )
+  p.add_argument(
     "--distributed",
     action="store_true",
     help="multi-host: join the other processes first (docs/multi_gpu.md)",
@@ -825,6 +831,40 @@ def _start(args, config) -> run_dir_lib.Owner:
   return owner
 
 
+def dry_run(args, config) -> None:
+  """What `_start` checks, without making anything, then the config (as a run prints it first)
+  and the plan: phases, iterations, env steps and sweep's cost estimate. Raises what `_start`
+  raises."""
+  from tpo_jax import sweep as sweep_lib  # sweep imports this module
+
+  restore = check_restore(args.restore, config) if args.restore else args.record.get("restore")
+  parallel.resolve_num_devices(config)
+  run_dir = run_dir_lib.path_for(config, args.name)
+  run_dir_lib.check_reusable(run_dir, args.resume)
+  print(json.dumps({**config.to_dict(), "mode": args.mode, "run_dir": run_dir}))
+  for field, (old, new) in args.resume_changes.items():
+    print(f"resume: {field} {old} -> {new} (from the command line)")
+  cost = sweep_lib.estimate(config, args.mode)
+  start = "from the beginning"
+  if args.resume:
+    done = run_dir_lib.latest_iteration(run_dir)
+    start = f"resumed from iteration {done}" if done else "from the beginning (no checkpoint yet)"
+  elif restore:
+    start = f"from {restore}"
+  seeds = f" x {config.num_seeds} seeds" if config.num_seeds > 1 else ""
+  print(
+    f"dry run: mode {args.mode}, {config.env} (preset {config.preset}), {start}: "
+    f"{config.num_iterations} iterations of T = {config.horizon} ({config.total_steps} env steps"
+    f"{seeds}; PPO {cost.ppo_iterations} + TPO {cost.tpo_iterations} iterations, switch at "
+    f"{config.switch_iteration}); about {duration(cost.seconds)} on {sweep_lib.ESTIMATE_DEVICE} "
+    f"for a run from scratch (env calls only: SGD and compiles not counted); run folder "
+    f"{run_dir} ({'reused' if args.resume else 'not created'})"
+    + (
+      "; --distributed: the other processes are not joined in a dry run" if args.distributed else ""
+    )
+  )
+
+
 def _train_run(args, config, run_dir: str) -> None:
   """The run itself, in its mode; prints the final returns."""
   abort_note = lambda: run_dir_lib.saved_note(run_dir, args.mode, config)
@@ -859,9 +899,13 @@ def main(argv: list[str] | None = None) -> int:
   try:
     # Before anything else touches jax: parsing a --resume already reads the run's checkpoints
     # through orbax, which starts JAX's backend.
-    if "--distributed" in argv or os.environ.get("JAX_COORDINATOR_ADDRESS"):
+    dry = build_parser().parse_args(argv).dry_run  # a dry run joins no other process
+    if not dry and ("--distributed" in argv or os.environ.get("JAX_COORDINATOR_ADDRESS")):
       parallel.initialize_distributed()
     args, config = parse(argv)
+    if args.dry_run:
+      dry_run(args, config)
+      return 0
     owner = _start(args, config)
   except (config_lib.ConfigError, TrainError, checkpoint_lib.CheckpointError) as e:
     print(f"error: {e}", file=sys.stderr)
