@@ -39,8 +39,8 @@ def point_run(tmp_path_factory):
       "total_steps": 8 * 8 * 3,
       "num_simulations": 4,
       "num_actions": 4,
-      "num_evals": 0,
-      "num_eval_envs": 2,
+      "num_evals": 1,
+      "num_eval_envs": 3,
     },
   )
   train.train(config, run_dir, phases=("ppo",), progress=False)
@@ -84,7 +84,7 @@ def _main(args, capsys):
 
 def test_both_modes_write_the_statistics(point_run, tmp_path, capsys):
   path = tmp_path / "results.json"
-  rc, out, _ = _main([point_run, "--episodes", 3, "--mode", "both", "--out", path], capsys)
+  rc, out, _ = _main([point_run, "--episodes", 3, "--actors", "both", "--out", path], capsys)
   assert rc == 0
   report = json.loads(path.read_text())
   assert report["env"] == "point" and report["step"] == 3 and report["episodes"] == 3
@@ -108,11 +108,48 @@ def test_both_modes_write_the_statistics(point_run, tmp_path, capsys):
     env,
     lambda k, obs, s: (policy_fn(s.obs), {}),
     normalizer.init(env.observation_size),
-    jax.random.fold_in(jax.random.PRNGKey(0), 0),
+    jax.random.PRNGKey(config.eval_seed),  # the default seed: the saved eval_seed
     3,
   )
   assert report["policy"]["return_mean"] == pytest.approx(float(expected["eval/return"]), 1e-5)
   assert report["policy"]["return_std"] == pytest.approx(float(expected["eval/return_std"]), 1e-4)
+
+
+def test_defaults_reproduce_the_logged_eval_return(point_run, tmp_path, capsys):
+  """With no --episodes and no --seed, the policy plays training's evaluation episodes (the saved
+  num_eval_envs from eval_seed, one batch): its mean return is the logged eval/return, exactly."""
+  path = tmp_path / "r.json"
+  rc, out, _ = _main([point_run, "--actors", "policy", "--out", path], capsys)
+  assert rc == 0 and "training's evaluation episodes" in out
+  report = json.loads(path.read_text())
+  with open(os.path.join(point_run, "final_metrics.json")) as f:
+    logged = json.load(f)
+  assert (report["episodes"], report["seed"], report["training_episodes"]) == (3, 10_000, True)
+  assert report["policy"]["return_mean"] == logged["eval/return"]
+  assert report["policy"]["return_std"] == pytest.approx(logged["eval/return_std"], rel=1e-6)
+  rc, _, _ = _main([point_run, "--actors", "policy", "--seed", 1, "--out", path], capsys)
+  assert rc == 0 and not json.loads(path.read_text())["training_episodes"]
+
+
+def test_actors_flag_and_its_old_spelling(point_run, tmp_path, capsys):
+  """--actors picks the actors; --mode, its old spelling, still works with a note, and train's
+  modes (pair, tpo, ppo) are refused in one line that says so. --dry-run writes nothing."""
+  path = tmp_path / "r.json"
+  rc, _, err = _main([point_run, "--mode", "policy", "--episodes", 2, "--out", path], capsys)
+  assert rc == 0 and "note: --mode policy is now --actors policy" in err
+  assert "search" not in json.loads(path.read_text())
+  rc, _, err = _main([point_run, "--mode", "pair"], capsys)
+  assert rc == 2 and "pair is a mode of train (pair, tpo, ppo)" in err and "--actors" in err
+  rc, _, err = _main([point_run, "--mode", "policy", "--actors", "search"], capsys)
+  assert rc == 2 and "give --actors once" in err
+  dry = tmp_path / "dry.json"
+  rc, out, _ = _main([point_run, "--dry-run", "--out", dry, "--num_simulations", 8], capsys)
+  assert rc == 0 and out.startswith("dry run: point from ") and not dry.exists()
+  assert "3 episodes of up to 50 steps per actor (policy, search), seed 10000" in out
+  rc, _, err = _main(
+    [point_run, "--dry-run", "--num_simulations", 8, "--parallel_simulations", 3], capsys
+  )
+  assert rc == 2 and "parallel_simulations 3 must divide num_simulations 8" in err
 
 
 def test_viewer_script_is_package_data():
@@ -154,7 +191,8 @@ def test_search_overrides_and_improves_on_the_policy_mean(point_run, tmp_path, c
   # The flags override the saved S and K. The search ranks children by r + gamma v(s') at
   # training's reward scale, so it needs a critic: on the 3-iteration point run it need not beat
   # the mean; on the saved pendulum PPO checkpoint (a critic that explains most of the return's
-  # variance) 16 simulations over 8 sampled actions do (-209 against -259 on these 8 episodes).
+  # variance) 16 simulations over 8 sampled actions do (-171 against -203 on these 8 episodes,
+  # from its eval_seed).
   path = tmp_path / "results.json"
   rc, _, _ = _main(
     [
@@ -203,7 +241,7 @@ def test_the_cli_search_plays_at_trainings_reward_scale(point_run, tmp_path, cap
 
   monkeypatch.setattr(search, "make_search_fn", recording)
   rc, _, _ = _main(
-    [point_run, "--episodes", 2, "--mode", "search", "--out", tmp_path / "r.json"], capsys
+    [point_run, "--episodes", 2, "--actors", "search", "--out", tmp_path / "r.json"], capsys
   )
   assert rc == 0 and scales
   raw, _ = checkpoint.restore_raw(point_run)
@@ -230,7 +268,7 @@ def test_missing_or_corrupt_checkpoint_is_one_line_and_exit_2(point_run, tmp_pat
   assert rc == 2
   last = err.strip().splitlines()[-1]
   assert last.startswith("error: checkpoint ") and "corrupt" in last
-  rc, _, err = _main([point_run, "--mode", "planning"], capsys)
+  rc, _, err = _main([point_run, "--actors", "planning"], capsys)
   assert rc == 2 and "invalid choice" in err
 
 
@@ -244,7 +282,7 @@ def test_a_picture_that_cannot_be_made_fails_alone_with_exit_3(
       point_run,
       "--episodes",
       2,
-      "--mode",
+      "--actors",
       "policy",
       "--out",
       path,

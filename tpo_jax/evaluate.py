@@ -1,6 +1,7 @@
 """`python -m tpo_jax.evaluate RUN_OR_CHECKPOINT`: test-time returns of a saved agent, and pictures.
 
-Two actors, each on the same N fresh episodes (one full episode per env, no auto-reset):
+Two actors (--actors), each on the same N fresh episodes (one full episode per env, no
+auto-reset):
 
   policy  the policy mean a = mu_theta(s), as in training's deterministic evaluation;
   search  the TPO tree search (search.py) as the actor, with the saved config's S, K, c_puct and
@@ -9,6 +10,10 @@ Two actors, each on the same N fresh episodes (one full episode per env, no auto
           its most visited root child (temperature_mode greedy) and puts no Dirichlet noise on
           the root priors (dirichlet_weight 0): both are exploration for training, as in
           AlphaZero's evaluation. --temperature_mode / --dirichlet_weight restore them.
+
+The episodes are, by default, the ones training's own evaluations played: the saved config's
+`num_eval_envs` episodes from `eval_seed`, in one batch, so the policy's mean return is the
+checkpoint's logged `eval/return` (--episodes N and --seed S ask for others).
 
 Everything comes from the checkpoint folder alone: the saved config (env, sizes, search
 settings), the policy and value parameters, and the observation normaliser. A run of vmapped
@@ -47,7 +52,7 @@ from tpo_jax import render as render_lib
 from tpo_jax import rollout as rollout_lib
 from tpo_jax import run_dir as run_dir_lib
 
-MODES = ("policy", "search", "both")
+MODES = ("policy", "search", "both")  # --actors (--mode, its old spelling)
 ACTORS = ("policy", "search")
 EXIT_BAD_INPUT = 2
 EXIT_PICTURE_FAILED = 3
@@ -90,6 +95,11 @@ def run_episodes(env, act_fn: ActFn, key, num_envs: int, record: bool = False):
   )
 
 
+def batch_key(key, i: int):
+  """The key of batch `i`: `key` itself for the first (training's evaluation), then fold_in."""
+  return key if i == 0 else jax.random.fold_in(key, i)
+
+
 def _first(count: int, x) -> Any:
   return x[:count]
 
@@ -99,16 +109,18 @@ def evaluate_actor(
 ) -> dict:
   """Runs `num_episodes` episodes in batches of `batch_size` (one compile); host numbers.
 
-  Batch i uses `fold_in(key, i)`, so two actors given the same key start from the same states.
+  Batch 0 uses `key` itself (so one batch of training's `num_eval_envs` from
+  `PRNGKey(eval_seed)` is its evaluation's episodes), batch i > 0 `fold_in(key, i)`; two actors
+  given the same key start from the same states.
   """
   run = jax.jit(functools.partial(run_episodes, env, act_fn, num_envs=batch_size, record=record))
   start = time.time()
-  compiled = run.lower(jax.random.fold_in(key, 0)).compile()
+  compiled = run.lower(key).compile()
   compile_s = time.time() - start
   start = time.time()
   returns, lengths, frames = [], [], None
   for i in range(math.ceil(num_episodes / batch_size)):
-    total, length, recorded = jax.device_get(compiled(jax.random.fold_in(key, i)))
+    total, length, recorded = jax.device_get(compiled(batch_key(key, i)))
     returns.append(np.asarray(total))
     lengths.append(np.asarray(length))
     if i == 0 and record:
@@ -148,8 +160,22 @@ _positive.__name__ = "positive integer"
 def build_parser() -> argparse.ArgumentParser:
   p = _Parser(prog="python -m tpo_jax.evaluate", description=__doc__.split("\n")[0])
   p.add_argument("checkpoint", help="a run folder, its checkpoints/ folder, or one step's folder")
-  p.add_argument("--episodes", type=_positive, default=10, help="episodes per actor (default 10)")
-  p.add_argument("--mode", choices=MODES, default="both", help="which actors (default both)")
+  p.add_argument(
+    "--episodes",
+    type=_positive,
+    default=None,
+    help="episodes per actor (default: the saved num_eval_envs, training's evaluation)",
+  )
+  p.add_argument(
+    "--actors", choices=MODES, default=None, help="which actors: policy, search or both (default)"
+  )
+  p.add_argument(
+    "--mode",
+    dest="old_mode",
+    default=None,
+    metavar="ACTORS",
+    help="the old spelling of --actors (train's --mode is pair, tpo or ppo)",
+  )
   p.add_argument(
     "--out",
     default=None,
@@ -172,7 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     "--render_actor",
     choices=ACTORS,
     default=None,
-    help="whose episode to picture (default: policy, or search with --mode search)",
+    help="whose episode to picture (default: policy, or search with --actors search)",
   )
   p.add_argument(
     "--viewer",
@@ -185,14 +211,43 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument(
     "--batch_size", type=_positive, default=None, help="episodes run in parallel (default: all)"
   )
-  p.add_argument("--seed", type=int, default=0, help="initial states (default 0)")
+  p.add_argument(
+    "--seed",
+    type=int,
+    default=None,
+    help="key of the episodes' initial states (default: the saved eval_seed, training's)",
+  )
   p.add_argument(
     "--averaged",
     action="store_true",
     help="play the parameters' moving average (a run trained with --policy_average > 0)",
   )
+  p.add_argument(
+    "--dry-run",
+    action="store_true",
+    help="check the flags and the checkpoint and print what would be evaluated; nothing is "
+    "compiled or written",
+  )
   cli.add_search_flags(p, TEST_TIME_SEARCH, "the saved config's; at test time as shown")
   return p
+
+
+def _actors_flag(args: argparse.Namespace) -> str:
+  """--actors, or --mode (its old spelling, with a note on stderr); train's modes are refused."""
+  old = args.old_mode
+  if old is None:
+    return args.actors or "both"
+  if old not in MODES:
+    train_modes = ("pair", "tpo", "ppo")
+    what = f"{old} is a mode of train (pair, tpo, ppo); " if old in train_modes else ""
+    raise config_lib.ConfigError(
+      f"--mode {old}: {what}evaluate's --mode is the old spelling of --actors, one of "
+      f"{', '.join(MODES)}"
+    )
+  if args.actors is not None and args.actors != old:
+    raise config_lib.ConfigError(f"--mode {old} and --actors {args.actors}: give --actors once")
+  print(f"note: --mode {old} is now --actors {old}", file=sys.stderr)
+  return old
 
 
 def _video_size(text: str) -> tuple[int, int]:
@@ -275,7 +330,7 @@ def _check_picture_flags(
   """--render_actor among the evaluated actors, --render a *.html, --video a known format."""
   if render_actor not in actors and (args.render or args.video):
     raise config_lib.ConfigError(
-      f"--render_actor {render_actor} is not evaluated with --mode {args.mode}"
+      f"--render_actor {render_actor} is not evaluated with --actors {args.actors}"
     )
   if args.render and not args.render.lower().endswith((".html", ".htm")):
     raise config_lib.ConfigError(
@@ -289,9 +344,16 @@ def _read_request(argv: list[str] | None) -> _Request:
   """Parses and checks the flags and reads the checkpoint's meta, with no compile; raises
   ConfigError, CheckpointError or RenderError (exit code 2) on a bad flag or checkpoint."""
   args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+  args.actors = _actors_flag(args)
   video_size = _video_size(args.video_size)
   directory, step, meta = checkpoint_lib.read_meta(args.checkpoint)
-  actors = ACTORS if args.mode == "both" else (args.mode,)
+  saved = meta["config"]
+  # Training's evaluation episodes unless asked otherwise (its logged eval/return).
+  if args.episodes is None:
+    args.episodes = int(saved.get("num_eval_envs", config_lib.BASE.num_eval_envs))
+  if args.seed is None:
+    args.seed = int(saved.get("eval_seed", config_lib.BASE.eval_seed))
+  actors = ACTORS if args.actors == "both" else (args.actors,)
   render_actor = args.render_actor or actors[0]
   _check_picture_flags(args, actors, render_actor)
   return _Request(args, video_size, directory, step, meta, actors, render_actor)
@@ -359,6 +421,7 @@ def _report_header(
     "episodes": args.episodes,
     "episode_length": episode_length,
     "seed": args.seed,
+    "training_episodes": training_episodes(request, episode_length, batch_size),
     "averaged": args.averaged,
     "batch_size": batch_size,
     "device": str(jax.devices()[0].platform),
@@ -442,6 +505,46 @@ def _make_pictures(request: _Request, env, frames, pictured: dict, failed: list[
   return pictures
 
 
+def training_episodes(request: _Request, episode_length: int, batch_size: int) -> bool:
+  """Whether these are the episodes training's evaluations played (its num_eval_envs from
+  eval_seed, one batch, its episode length): then the policy's mean is its logged eval/return."""
+  saved, args = request.meta["config"], request.args
+  return (
+    args.episodes == saved.get("num_eval_envs")
+    and args.seed == saved.get("eval_seed")
+    and batch_size == args.episodes
+    and episode_length == saved.get("episode_length")
+  )
+
+
+def _dry_run(request: _Request) -> None:
+  """What `main` would evaluate, from the flags and the checkpoint's metadata alone (nothing
+  loaded, compiled or written); raises ConfigError for a search flag the saved config refuses."""
+  args, saved = request.args, request.meta["config"]
+  if "search" in request.actors:
+    base = config_lib.from_dict(saved, check=False)
+    config_lib.with_overrides(
+      base, cli.search_overrides(args, TEST_TIME_SEARCH), "the command line"
+    )
+  episode_length = args.episode_length or saved.get("episode_length")
+  batch_size = min(args.batch_size or args.episodes, args.episodes)
+  out = args.out or default_out(os.path.dirname(request.directory), request.step)
+  same = training_episodes(request, episode_length, batch_size)
+  pictures = [p for p in (args.render, args.video) if p]
+  print(
+    f"dry run: {saved.get('env')} from {os.path.join(request.directory, str(request.step))}: "
+    f"{args.episodes} episodes of up to {episode_length} steps per actor "
+    f"({', '.join(request.actors)}), seed {args.seed}"
+    + (" (training's evaluation episodes)" if same else "")
+    + f"; results -> {out}"
+    + (
+      f"; pictures ({request.render_actor}'s first episode) -> {', '.join(pictures)}"
+      if pictures
+      else ""
+    )
+  )
+
+
 def main(argv: list[str] | None = None) -> int:
   """The command line (the module's docstring); returns the exit code."""
   failed: list[str] = []  # pictures that could not be made, "what: why"
@@ -453,6 +556,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"error: {e}", file=sys.stderr)
     return EXIT_BAD_INPUT
   args = request.args
+  if args.dry_run:
+    try:
+      _dry_run(request)
+    except config_lib.ConfigError as e:
+      print(f"error: {e}", file=sys.stderr)
+      return EXIT_BAD_INPUT
+    return 0
   if args.video:
     _select_gl_backend(args, failed)
 
@@ -476,6 +586,8 @@ def main(argv: list[str] | None = None) -> int:
   frames = _run_actors(env, act_fns, request, batch_size, report)
   out = args.out or default_out(os.path.dirname(request.directory), request.step)
   header = f"{env.name}, step {request.step}, {args.episodes} episodes, seed {args.seed}"
+  if training_episodes(request, episode_length, batch_size):
+    header += " (training's evaluation episodes: the policy's return is its logged eval/return)"
   print(_table(report, header))
   if not _write_results(out, report):
     return 1
