@@ -65,12 +65,14 @@ modes:
 
 examples (this python; in the repository, `make train ARGS="..."` runs the same):
   {train} --env point --preset smoke --name try
+  {train} --env ant --dry-run            # the plan and its cost, nothing started
   {train} --resume --name try            # every setting from runs/try/config.json
   {train} --resume --name try --total_steps 1e6   # extend it
   {train} --env hopper --mode tpo --restore runs/<run>/ppo/checkpoints/976
 
 A resumed run takes every setting from its own config.json; only these may change:
 {resumable}. Negative values parse in both forms: --learning_rate -1e-3 and --learning_rate=-1e-3.
+A boolean field is a switch: --mean_child, --no-mean_child (or --mean_child true|false).
 """
 
 
@@ -78,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
   p = cli.Parser(
     prog=run_dir_lib.command("train"),
     usage="%(prog)s [--env ENV] [--preset PRESET] [--mode MODE] [--name NAME] "
-    "[--resume] [--FIELD VALUE ...]",
+    "[--resume] [--dry-run] [--FIELD VALUE ...]",
     description="Trains PPO, then TPO (tree search policy optimisation), on one "
     "task. Every config field is a flag.",
     epilog=_EPILOG.format(
