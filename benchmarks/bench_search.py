@@ -273,7 +273,9 @@ def _table(rows: list[dict], keys: list[str]) -> str:
 
 
 def main(argv=None):
-  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  parser = argparse.ArgumentParser(
+    description=__doc__.split("\n\n")[0], formatter_class=cli.HelpFormatter
+  )
   parser.add_argument("--env", default="point", help=f"one of {', '.join(envs.ALL_ENVS)}")
   parser.add_argument("--batch", type=_ints, default=[1, 64, 256, 1024])
   parser.add_argument("--parallel", type=_ints, default=[1], help="P values, one row each")
