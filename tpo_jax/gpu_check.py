@@ -21,7 +21,7 @@ from tpo_jax import cli
 # The jax of every GPU figure in BENCHMARKS.md (on Python 3.12); the cuda extra pins
 # pyproject.toml's, which runs on Python 3.11 too.
 MEASURED_JAX = "0.11.2"
-CUDA_PLUGIN = "jax_cuda12_plugin"
+CUDA_PLUGINS = ("jax_cuda12_plugin", "jax_cuda13_plugin")  # the cuda extra's; newer jax's
 
 
 def _why_no_gpu() -> str:
@@ -29,7 +29,7 @@ def _why_no_gpu() -> str:
   platforms = os.environ.get("JAX_PLATFORMS", "")
   if platforms and "cuda" not in platforms and "gpu" not in platforms:
     return f"JAX_PLATFORMS={platforms} keeps jax off the GPU; unset it"
-  if importlib.util.find_spec(CUDA_PLUGIN) is None:
+  if not any(importlib.util.find_spec(name) for name in CUDA_PLUGINS):
     return (
       "this venv's jax has no CUDA plugin: install it with `make gpu-check EXTRAS=dev,cuda` "
       "(jax[cuda12], pyproject.toml's cuda extra)"
