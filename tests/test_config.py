@@ -286,3 +286,14 @@ def test_dry_run_checks_what_a_start_checks_and_makes_nothing(tmp_path, capsys):
   (root / "x" / "config.json").write_text("{}")
   assert train_cli.main(argv) == 2
   assert "already exists; continue it with --resume" in capsys.readouterr().err
+
+
+def test_gpu_check_fails_clearly_without_a_gpu(capsys, monkeypatch):
+  """`make gpu-check` on the tests' CPU: the backend and devices on stdout, exit 1, and why."""
+  from tpo_jax import gpu_check
+
+  monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+  assert gpu_check.main([]) == 1
+  out, err = capsys.readouterr()
+  assert out.startswith("jax ") and "backend cpu" in out
+  assert "jax sees no GPU" in err and "JAX_PLATFORMS=cpu" in err
