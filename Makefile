@@ -1,6 +1,6 @@
 # Every target sets itself up: the first use creates .venv and installs pinned dependencies.
 # GPU: make gpu-check EXTRAS=dev,cuda (installs jax[cuda12] into the same venv and checks that
-# jax sees the GPU); every target given a cuda EXTRAS runs that check first. `make help` lists it all.
+# jax sees the GPU); every target given a cuda EXTRAS runs that check first. `make help`: it all.
 PYTHON  ?= python3
 VENV    := .venv
 BIN     := $(VENV)/bin
