@@ -613,7 +613,12 @@ _Parser = cli.Parser  # one-line errors; negative numbers parse as values
 def build_parser() -> argparse.ArgumentParser:
   p = _Parser(prog="python -m tpo_jax.sweep", description=__doc__.split("\n")[0])
   sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-  r = sub.add_parser("run", help="run (or resume) every run of a spec's grid")
+  r = sub.add_parser(
+    "run",
+    help="run (or resume) every run of a spec's grid",
+    usage="%(prog)s SPEC [--dry-run] [--small] [--out OUT] [--envs ENVS] [--seeds SEEDS] "
+    "[--config FILE.json] [--set FIELD=VALUE ...] [--FIELD VALUE ...]",
+  )
   r.add_argument("spec", help="a spec JSON file, e.g. experiments/table3.json")
   r.add_argument(
     "--out",
