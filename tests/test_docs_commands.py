@@ -48,22 +48,15 @@ CHECKOUT_DIRS = ("experiments/", "benchmarks/", "tests/", "docs/", "tpo_jax/")
 # another kind of run by the same placeholder).
 PLACEHOLDERS = {"<name>": "docs-pair", "<run>": "docs-ppo"}
 PLACEHOLDERS_IN = {"docs/watch.md": {"<name>": "docs-tpo"}}  # `make eval RUN=runs/<name>`: tpo mode
-# Results an earlier command of the same block writes: made (one run.json) in the scratch folder.
-WRITTEN_BEFORE = {
-  "experiments/results/table3": "docs/sweeps.md: `sweep run experiments/table3.json` runs first",
-}
+# Results folders that a command printed before (the sweep of this spec, its `out`) writes: made
+# (one run.json) in the scratch folder.
+WRITTEN_BEFORE = {"experiments/results/mujoco/table3": "experiments/table3.json"}
 ANT_SIZES = (27, 8)  # ant's observation and action sizes (README's Table 1)
-# Commands the docs print that fail as printed, found by this test and left to the docs' owners;
-# strict: once fixed, the test says so and the entry goes.
-_OLD_DEFAULTS = (
-  "its experiments/results/ folder holds the runs of the defaults before 2026-12-20 "
-  "(replay_iterations 0), so the sweep refuses to reuse it: the command needs another --out"
-)
-KNOWN_BROKEN = {
-  "make sweep SPEC=experiments/cpu_suite.json": _OLD_DEFAULTS,
-  "make sweep SPEC=experiments/cpu_suite_mjx.json": _OLD_DEFAULTS,
-  "make sweep SPEC=experiments/cpu_suite_mjx_s16.json": _OLD_DEFAULTS,
-}
+# Commands the docs print that fail as printed, left to the docs' owners: {command: why}. Strict
+# xfails, so a fixed one says so and its entry goes. (This test found three: README's
+# `make sweep SPEC=experiments/cpu_suite*.json` met results of older defaults in their folders,
+# until each spec named its own `out`.)
+KNOWN_BROKEN: dict[str, str] = {}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -317,7 +310,9 @@ def make_scratch(tmp: str) -> str:
   _link_children(os.path.join(ROOT, "experiments"), os.path.join(cwd, "experiments"), ("results",))
   results = os.path.join(cwd, "experiments", "results")
   _link_children(os.path.join(ROOT, "experiments", "results"), results)
-  for path in WRITTEN_BEFORE:
+  for path, spec in WRITTEN_BEFORE.items():
+    with open(os.path.join(ROOT, spec)) as f:
+      assert json.load(f).get("out") == path, f"{spec} no longer writes {path}"
     os.makedirs(os.path.join(cwd, path, "ant", "base", "seed0"))
     with open(os.path.join(cwd, path, "ant", "base", "seed0", "run.json"), "w") as f:
       f.write("{}")
