@@ -303,18 +303,28 @@ def _fixture_runs(cwd: str) -> list[dict]:
   return checkpoints
 
 
+def _real_folder(cwd: str, path: str) -> str:
+  """cwd/path as folders of the scratch's own (a linked folder on the way is replaced by a folder
+  of links to its children), so that what is made there never lands in the checkout."""
+  here = cwd
+  for part in path.split("/"):
+    here = os.path.join(here, part)
+    if os.path.islink(here):
+      target = os.readlink(here)
+      os.remove(here)
+      _link_children(target, here)
+    os.makedirs(here, exist_ok=True)
+  return here
+
+
 def make_scratch(tmp: str) -> str:
   """A folder laid out as the checkout (links), with the fixture runs; returns its path."""
   cwd = os.path.join(tmp, "checkout")
-  _link_children(ROOT, cwd, skip=("experiments", "runs", ".venv", ".git", ".cache"))
-  _link_children(os.path.join(ROOT, "experiments"), os.path.join(cwd, "experiments"), ("results",))
-  results = os.path.join(cwd, "experiments", "results")
-  _link_children(os.path.join(ROOT, "experiments", "results"), results)
+  _link_children(ROOT, cwd, skip=("runs", ".venv", ".git", ".cache"))
   for path, spec in WRITTEN_BEFORE.items():
     with open(os.path.join(ROOT, spec)) as f:
       assert json.load(f).get("out") == path, f"{spec} no longer writes {path}"
-    os.makedirs(os.path.join(cwd, path, "ant", "base", "seed0"))
-    with open(os.path.join(cwd, path, "ant", "base", "seed0", "run.json"), "w") as f:
+    with open(os.path.join(_real_folder(cwd, f"{path}/ant/base/seed0"), "run.json"), "w") as f:
       f.write("{}")
   checks = [{"kind": "checkpoint", **c} for c in _fixture_runs(cwd)]
   for rc, output in run_child(checks, cwd, tmp):
@@ -419,9 +429,8 @@ def _run_check(check: dict) -> int:
 
     return importlib.import_module(target).main(argv) or 0
   if kind == "compile":
-    import py_compile
-
-    py_compile.compile(target, doraise=True)
+    with open(target) as f:
+      compile(f.read(), target, "exec")  # a syntax error fails; nothing is written
     return 0
   import runpy  # kind == "parser"
 
