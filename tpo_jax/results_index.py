@@ -113,7 +113,7 @@ def current_defaults() -> str:
   return DEFAULTS_HISTORY[-1].commit
 
 
-def _change(commit: str) -> DefaultsChange | None:
+def defaults_change(commit: str) -> DefaultsChange | None:
   return next((c for c in DEFAULTS_HISTORY if c.commit == commit), None)
 
 
@@ -356,7 +356,7 @@ def reproduced_by(run: RunInfo, all_specs: dict[str, dict], defaults_of: str = "
 # Cells.
 
 
-def _value(v: Any) -> str:
+def format_value(v: Any) -> str:
   if isinstance(v, bool):
     return str(v).lower()
   if isinstance(v, list | tuple):
@@ -403,7 +403,7 @@ def overrides_cell(entry: Entry, all_specs: dict[str, dict]) -> str:
   """The runs' differences from their spec under the defaults of their day; runs that differ in
   them are named."""
   defaults_of = entry.meta.get("defaults_of", "")
-  if not _change(defaults_of):
+  if not defaults_change(defaults_of):
     return "? (no defaults_of)"
   if not entry.sweep:
     names = ", ".join(r.name for r in entry.runs)
@@ -412,7 +412,7 @@ def overrides_cell(entry: Entry, all_specs: dict[str, dict]) -> str:
   groups: dict[str, list[RunInfo]] = {}
   for run in entry.runs:
     diff = differences(run, spec, defaults_of)
-    text = "?" if diff is None else ", ".join(f"{k}={_value(v)}" for k, v in diff.items())
+    text = "?" if diff is None else ", ".join(f"{k}={format_value(v)}" for k, v in diff.items())
     groups.setdefault(text or "none", []).append(run)
   if len(groups) == 1:
     return next(iter(groups))
@@ -420,7 +420,7 @@ def overrides_cell(entry: Entry, all_specs: dict[str, dict]) -> str:
 
 
 def defaults_cell(entry: Entry) -> str:
-  change = _change(entry.meta.get("defaults_of", ""))
+  change = defaults_change(entry.meta.get("defaults_of", ""))
   return f"{change.commit} ({change.date})" if change else "?"
 
 
@@ -637,7 +637,9 @@ def render(repo: str = REPO, tracked: bool = True) -> str:
           c.commit,
           c.date,
           c.what,
-          ", ".join(f"{k}: {_value(a)} → {_value(b)}" for k, (a, b) in c.changes.items())
+          ", ".join(
+            f"{k}: {format_value(a)} → {format_value(b)}" for k, (a, b) in c.changes.items()
+          )
           + (f" ({c.env})" if c.env else ""),
         ]
         for c in DEFAULTS_HISTORY
