@@ -62,8 +62,10 @@ $(VENV)/.installed-tensorboard: $(STAMP)
 sweep: $(STAMP)
 	$(BIN)/python -m tpo_jax.sweep run $(SPEC) $(ARGS)
 
+# Every results folder's report/, then README.md's status table from them (tpo_jax/status.py).
 report: $(STAMP)
 	$(BIN)/python -m tpo_jax.sweep report $(RESULTS)
+	$(BIN)/python -m tpo_jax.status
 
 # experiments/results/INDEX.md from the results folders (tests/test_results_index.py checks it).
 index: $(STAMP)
