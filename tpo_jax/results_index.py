@@ -55,11 +55,13 @@ EVAL_ONLY = frozenset(
 )
 # Fields a run's folder and the spec's own keys set, not overrides.
 NOT_OVERRIDES = frozenset({"env", "preset", "seed", "num_seeds", "run_dir", "num_devices"})
-# Where a folder is cited: the log (docs/fidelity.md), the READMEs, the ablations' write-ups.
+# Where a folder is cited: the READMEs, the reference and analysis (docs/), the dated log
+# (experiments/log/), the ablations' write-ups.
 DOCS = (
   "README.md",
   "BENCHMARKS.md",
-  "docs/*.md",
+  "docs/**/*.md",
+  "experiments/log/*.md",
   "experiments/ablations/**/*.md",
   "experiments/results/**/README.md",
 )
