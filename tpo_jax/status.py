@@ -42,7 +42,9 @@ PLAY, POLICY = report_lib.RETURN_KEY, report_lib.EVAL_KEY
 
 @dataclasses.dataclass(frozen=True)
 class Row:
-  """One task's row: its results folder under experiments/results/."""
+  """One task's row: its results folder under experiments/results/, one whose runs have today's
+  defaults or one under a group's superseded/ (its sweep.json names the change that replaced
+  them)."""
 
   env: str
   folder: str
@@ -152,8 +154,8 @@ def _settings(row: Row, repo: str) -> dict:
   if change is None:
     defaults = "today's defaults"
   else:
-    fields = ", ".join(f"{f}={index_lib.format_value(runs[0].config[f])}" for f in change.changes)
-    defaults = f"defaults before {change.date} ({fields})"
+    then = ", ".join(f"{f}={index_lib.format_value(runs[0].config[f])}" for f in change.changes)
+    defaults = f"defaults before {change.date} ({then})"
   return {**settings, "ran": f"{device}, {defaults}"}
 
 
