@@ -102,13 +102,16 @@ else
 	$(BIN)/python -m tpo_jax.sweep run $(SPEC) $(ARGS)
 endif
 
+# Every results folder's report/, then README.md's status table from them (tpo_jax/status.py).
 report: $(STAMP)
 ifeq ($(strip $(RESULTS)),)
 	$(BIN)/python -m tpo_jax.sweep report --dry-run $(ALL_RESULTS)
+	$(BIN)/python -m tpo_jax.status --check || true
 	@echo 'make report: nothing written. Redraw one: make report RESULTS=experiments/results/<group>/<name>;'
-	@echo '  all of the above: make report RESULTS=all (a few minutes on two CPU cores)'
+	@echo '  all of the above and the README status table: make report RESULTS=all (a few minutes on two CPU cores)'
 else
 	$(BIN)/python -m tpo_jax.sweep report $(if $(filter all,$(RESULTS)),$(ALL_RESULTS),$(RESULTS))
+	$(BIN)/python -m tpo_jax.status
 endif
 
 # experiments/results/INDEX.md from the results folders (tests/test_results_index.py checks it).
