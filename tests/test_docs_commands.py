@@ -1,4 +1,4 @@
-"""Every command README.md and docs/*.md print runs as printed, checked without running anything.
+"""Every command README.md and docs/**/*.md print runs as printed, checked without running anything.
 
 The commands are the lines of their ```bash blocks and indented code blocks that invoke `make`,
 `python -m tpo_jax...` (`.venv/bin/python`, `python3`), `python experiments/...` or
@@ -36,7 +36,10 @@ import sys
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-DOCS = ["README.md", *sorted(os.path.relpath(p, ROOT) for p in glob.glob(f"{ROOT}/docs/*.md"))]
+DOCS = [
+  "README.md",
+  *sorted(os.path.relpath(p, ROOT) for p in glob.glob(f"{ROOT}/docs/**/*.md", recursive=True)),
+]
 PYTHONS = ("python", "python3", ".venv/bin/python")
 DRY_RUN_MODULES = ("tpo_jax.train", "tpo_jax.evaluate", "tpo_jax.sweep")
 # Scripts with no parser to check the arguments against (the spec path is still checked).
@@ -368,8 +371,8 @@ def test_the_docs_print_the_commands_this_test_knows():
     "make train ENV=ant",
     "make train NAME=<name> ARGS=--resume",
     "python -m tpo_jax.sweep run experiments/table3.json --dry-run",
-    "python experiments/branch_ablation.py experiments/ablations/pendulum_r2.json",
-    "make eval RUN=runs/<name>/tpo ARGS=--episodes 10 --render episode.html --video episode.gif",
+    "make gpu-check EXTRAS=dev,cuda",
+    "make eval RUN=runs/<name>/tpo ARGS=--episodes 10 --render episode.html",
     "python -m tpo_jax.train --distributed --env humanoid --preset fast --num_envs 16384 --name "
     "humanoid-2x8 --run_dir /shared/runs",
   ):
