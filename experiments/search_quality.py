@@ -160,15 +160,19 @@ def lookahead_q(env, nets, state, roots, actions, steps: int, discount: float, s
     (r * c,) + x.shape[1:]
   )
   states = jax.vmap(env.step)(jax.tree.map(tile, roots), actions.reshape(r * c, a))
-  total, alive, weight = states.reward, 1.0 - states.terminated, discount
+  total, alive, weight = states.reward, 1.0 - states.terminated, jnp.float32(discount)
   alive_done = 1.0 - states.done
-  for _ in range(steps - 1):
+
+  def one_step(_, carry):  # a loop, not unrolled: a long lookahead compiles like a short one
+    states, total, alive, alive_done, weight = carry
     new = jax.vmap(env.step)(states, policy(states.obs)[0])
     total = total + alive_done * weight * new.reward
     alive = alive * jnp.where(alive_done > 0, 1.0 - new.terminated, 1.0)
     alive_done = alive_done * (1.0 - new.done)
-    weight = weight * discount
-    states = new
+    return new, total, alive, alive_done, weight * discount
+
+  carry = (states, total, alive, alive_done, weight)
+  states, total, alive, _, weight = jax.lax.fori_loop(0, steps - 1, one_step, carry)
   # a truncated episode is bootstrapped from where it stopped, as GAE does; a terminated one not
   total = total + alive * weight * value(states.obs)
   return total.reshape(r, c)
