@@ -11,3 +11,12 @@ jax.config.update(
   "jax_compilation_cache_dir", os.path.join(os.path.dirname(__file__), "..", ".cache", "jax-tests")
 )
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+
+
+# `make test`'s time budget: a summary line, and a loud warning past it (tests/budget_plugin.py).
+from budget_plugin import (  # noqa: E402, F401
+  pytest_addoption,
+  pytest_runtest_logreport,
+  pytest_sessionstart,
+  pytest_terminal_summary,
+)

@@ -144,9 +144,8 @@ def test_cartpole_swingup_starts_hanging_scores_one_upright_and_truncates():
   np.testing.assert_allclose(s.obs[1], -1.0, atol=1e-3)  # cos(theta): hanging down
   s = step(s, jnp.zeros(1))
   assert 0.0 <= float(s.reward) < 1e-3
-  up = s.replace(
-    core=s.core.replace(pipeline_state=env._env.pipeline_init(jnp.zeros(2), jnp.zeros(2)))
-  )
+  upright = jax.jit(env._env.pipeline_init)(jnp.zeros(2), jnp.zeros(2))  # eager MJX: ~20 s
+  up = s.replace(core=s.core.replace(pipeline_state=upright))
   assert float(step(up, jnp.zeros(1)).reward) > 0.999
   assert float(step(up, jnp.ones(1)).reward) < 0.81  # small control: (4 + 0) / 5 at |u| = 1
   for _ in range(199):
@@ -154,9 +153,10 @@ def test_cartpole_swingup_starts_hanging_scores_one_upright_and_truncates():
   assert (float(s.terminated), float(s.truncated), int(s.time)) == (0.0, 1.0, 200)
 
 
-# Stepping compiles MJX (15-30 s per task on CPU): the default run steps the headline task and
-# the one we build ourselves (test_evaluate.py plays hopper episodes); `make test-all` steps all.
-_STEPPED_BY_DEFAULT = ("ant", "swimmer")
+# Stepping compiles MJX (15-40 s per task on CPU): the default run steps the task we build
+# ourselves (swimmer), test_evaluate.py plays hopper episodes and the tests above step cartpole,
+# reacher and the double pendulum; `make test-all` steps every task here, ant (42 s) included.
+_STEPPED_BY_DEFAULT = ("swimmer",)
 
 
 @pytest.mark.mjx

@@ -1,7 +1,8 @@
 """Regression guards: a few TPO iterations from a saved PPO checkpoint (tests/data/<task>_ppo,
 tests/make_guard_checkpoint.py) must keep the policy's std and must not lower the deterministic
 policy's return. CPU-sized tasks of each kind: pendulum (gymnax), reacher and the cartpole swing-up
-(MJX)."""
+(MJX). `make test` runs the pendulum and cartpole guards (about 3 min on 2 cores); `make
+test-all` the reacher's as well."""
 
 import json
 import os
@@ -21,14 +22,21 @@ PAPER_LITERAL = json.load(
 )
 
 
-def _policy_std_and_eval(c, env, state, obs):
+def _measure_fn(c, env, probe):
+  """(params, obs_stats) -> (mean policy std on the probe observations, deterministic return on
+  64 evaluation episodes), compiled once for the before and after measurements."""
   from tpo_jax import normalizer, rollout
 
   nets = train_step.make_networks(c, env)
-  std = nets.policy(state.params, normalizer.normalize(state.obs_stats, obs))[1]
-  act = lambda k, o, s: (nets.policy(state.params, o)[0], {})
-  ret = rollout.evaluate(env, act, state.obs_stats, jax.random.PRNGKey(99), 64)["eval/return"]
-  return float(jnp.mean(std)), float(ret)
+
+  @jax.jit
+  def measure(params, obs_stats):
+    std = nets.policy(params, normalizer.normalize(obs_stats, probe))[1]
+    act = lambda k, o, s: (nets.policy(params, o)[0], {})
+    ret = rollout.evaluate(env, act, obs_stats, jax.random.PRNGKey(99), 64)["eval/return"]
+    return jnp.mean(std), ret
+
+  return lambda state: tuple(float(x) for x in measure(state.params, state.obs_stats))
 
 
 TPO_GUARD_ITERATIONS = 8
@@ -47,12 +55,13 @@ def tpo_from_saved_checkpoint(task="pendulum", iterations=TPO_GUARD_ITERATIONS, 
   target = jax.jit(init_fn)(jax.random.PRNGKey(1))
   source = os.path.join(fixture.path(task), "checkpoints")
   state = train_cli.restore_state(c, target, source, train_cli._expected_meta(c, env))
-  probe = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(5), 256)).obs
-  before = _policy_std_and_eval(c, env, state, probe)
+  probe = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(5), 256)).obs
+  measure = _measure_fn(c, env, probe)
+  before = measure(state)
   step_fn = jax.jit(step_fn)
   for _ in range(iterations):
     state, _ = step_fn(state, jnp.asarray(True))
-  return before, _policy_std_and_eval(c, env, state, probe)
+  return before, measure(state)
 
 
 @pytest.fixture(scope="module")
@@ -86,10 +95,11 @@ def test_the_guard_catches_the_paper_literal_collapse():
 
 
 @pytest.fixture(scope="module")
-def reacher_guard():
+def reacher_guard():  # `make test-all` only: the cartpole guard below checks the same on MJX
   return tpo_from_saved_checkpoint("reacher")
 
 
+@pytest.mark.slow
 def test_tpo_from_a_saved_reacher_checkpoint_keeps_std_and_deterministic_return(reacher_guard):
   """The same guard on an MJX task: brax's reacher at solver 2 / 5, its checkpoint seed 0 of the
   suite's run at the switch (50 PPO iterations, deterministic return about -7.3). Measured on
