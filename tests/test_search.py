@@ -4,7 +4,10 @@ XLA's CPU compiler takes seconds per search program, so the tests are built to c
 a handful of shared SearchConfigs, a hand-made policy and value whose coefficients are arguments
 (`theta`) so that one compiled search serves them all, roots made in NumPy, and "rbg" PRNG keys
 (threefry's CPU kernels alone cost ~1.5 s of compilation per program; the search does not care
-which key implementation it gets). Every search runs under `jax.debug_nans`.
+which key implementation it gets). The programs are compiled with LLVM's cheap optimisation level
+(`FAST_COMPILE`: ~40% less compile time per search, and these tiny batches run in milliseconds
+either way); the checks of the host's own arithmetic are jitted too (eager dispatch compiles a
+kernel per op). Every search runs under `jax.debug_nans`.
 """
 
 from __future__ import annotations
@@ -55,13 +58,22 @@ def key(seed):
   return jax.random.key(seed, impl="rbg")
 
 
+# XLA CPU's backend (LLVM) at its cheap level: the same HLO program, compiled faster.
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def fast_jit(fn, **kwargs):
+  return jax.jit(fn, compiler_options=FAST_COMPILE, **kwargs)
+
+
 @functools.cache
 def _compiled(config: SearchConfig):
   def fn(theta, roots, key):
     policy, value = functools.partial(policy_fn, theta), functools.partial(value_fn, theta)
     return search_lib.search(policy, value, ENV.step, roots, key, config)
 
-  return jax.jit(fn)
+  # S = 512 runs long enough for LLVM's optimisations to pay for themselves.
+  return fast_jit(fn) if config.num_simulations < 256 else jax.jit(fn)
 
 
 @pytest.fixture(autouse=True)
@@ -73,6 +85,10 @@ def _debug_nans():
 
 def run(config, roots, seed=0, theta=THETA):
   return jax.device_get(_compiled(config)(theta, roots, key(seed)))
+
+
+# tree.regularized_policy jitted (c_puct traced: one program for every c_puct).
+regularized_policy = fast_jit(tree_lib.regularized_policy)
 
 
 BATCH = 16  # one batch size everywhere: a new shape would be a new compilation
@@ -227,15 +243,15 @@ def test_search_beats_policy_mean_and_concentrates():
   assert np.mean(out.action_index == best_child) > 0.9
 
 
-def test_regularized_policy_solves_its_objective():
-  """tree.regularized_policy is the maximiser of q.y - lambda_N KL(p || y) on the simplex: no
-  point of the simplex scores higher, and it follows Q more as the visits grow (lambda_N falls)."""
+@fast_jit
+def _regularized_policy_objective():
+  """(q, pi at 2 visits per child, pi at 1000, pi's objective, the best of 1024 other points',
+  alpha) of test_regularized_policy_solves_its_objective, as one program."""
   key_q, key_p, key_y = jax.random.split(jax.random.PRNGKey(3), 3)
   q = jax.random.uniform(key_q, (6, 8))
   priors = jax.nn.softmax(jax.random.normal(key_p, (6, 8)))
   visits = jnp.full((6, 8), 2)
   pi = tree_lib.regularized_policy(q, priors, visits, c_puct=3.0)
-  np.testing.assert_allclose(jnp.sum(pi, -1), 1.0, rtol=1e-6)
   lam = 3.0 * np.sqrt(16.0) / (8 + 16)
 
   def objective(y):
@@ -243,14 +259,22 @@ def test_regularized_policy_solves_its_objective():
 
   others = jax.random.dirichlet(key_y, jnp.ones(8), (512, 6))  # [512, 6, 8]
   others = jnp.concatenate([others, (0.9 * pi + 0.1 * others)], axis=0)  # and points near pi
-  assert jnp.all(objective(pi) >= jnp.max(jax.vmap(objective)(others), axis=0) - 1e-6)
   # Stationarity: pi_k (alpha - q_k) = lambda_N p_k for one alpha per row.
   alpha = q + lam * priors / pi
-  np.testing.assert_allclose(alpha, alpha[:, :1] * jnp.ones((1, 8)), rtol=1e-4)
   many = tree_lib.regularized_policy(q, priors, jnp.full((6, 8), 1000), c_puct=3.0)
-  best = jnp.argmax(q, -1)
-  rows = jnp.arange(6)
-  assert jnp.all(many[rows, best] > pi[rows, best])
+  return q, pi, many, objective(pi), jnp.max(jax.vmap(objective)(others), axis=0), alpha
+
+
+def test_regularized_policy_solves_its_objective():
+  """tree.regularized_policy is the maximiser of q.y - lambda_N KL(p || y) on the simplex: no
+  point of the simplex scores higher, and it follows Q more as the visits grow (lambda_N falls)."""
+  q, pi, many, score, best_other, alpha = jax.device_get(_regularized_policy_objective())
+  np.testing.assert_allclose(np.sum(pi, -1), 1.0, rtol=1e-6)
+  assert np.all(score >= best_other - 1e-6)
+  np.testing.assert_allclose(alpha, alpha[:, :1] * np.ones((1, 8)), rtol=1e-4)
+  best = np.argmax(q, -1)
+  rows = np.arange(6)
+  assert np.all(many[rows, best] > pi[rows, best])
 
 
 def test_regularized_mean_target_is_the_mean_of_pi_bar():
@@ -267,7 +291,7 @@ def test_regularized_mean_target_is_the_mean_of_pi_bar():
   np.testing.assert_array_equal(visits_out.std, reg_out.std)
   q = np.asarray(reg_out.children_q)
   lo, hi = q.min(-1, keepdims=True), q.max(-1, keepdims=True)  # the root's edges span the tree's
-  pi = tree_lib.regularized_policy((q - lo) / (hi - lo), reg_out.priors, reg_out.visits, 1.0)
+  pi = regularized_policy((q - lo) / (hi - lo), reg_out.priors, reg_out.visits, 1.0)
   expected = np.sum(np.asarray(pi)[..., None] * np.asarray(reg_out.children_actions), axis=1)
   np.testing.assert_allclose(reg_out.mean, expected, rtol=1e-5, atol=1e-6)
   assert np.all(np.asarray(pi) > 0)
@@ -323,7 +347,28 @@ def test_bounded_sigma_target_is_the_unbiased_spread_within_a_step_of_the_policy
 
 
 def _keep_where(mask, new, old):
-  return np.where(mask.reshape(mask.shape + (1,) * (new.ndim - mask.ndim)), new, old)
+  return jnp.where(mask.reshape(mask.shape + (1,) * (new.ndim - mask.ndim)), new, old)
+
+
+@fast_jit
+def _lookahead_by_hand(children, gamma):
+  """r_1 + gamma r_2 + gamma^2 v(s_2) along the policy's mean from each of `children` (the env
+  stepped twice, a rollout that ends stopping there); returns (expected value, the discount
+  left, whether it bootstraps, v of the children themselves)."""
+  state, total, weight = children, 0.0, 1.0
+  alive = children.done == 0
+  boot = jnp.ones_like(alive)
+  for _ in range(2):
+    new = jax.vmap(jax.vmap(ENV.step))(state, policy_fn(THETA, state.obs)[0])
+    total = total + jnp.where(alive, weight * new.reward, 0.0)
+    weight = jnp.where(alive, weight * gamma, weight)
+    stopped = alive & (new.done > 0)
+    boot = jnp.where(stopped, new.terminated == 0, boot)
+    state = jax.tree.map(functools.partial(_keep_where, alive), new, state)
+    alive = alive & ~stopped
+  expected = total + jnp.where(boot, weight * value_fn(THETA, state.obs), 0.0)
+  expected = jnp.where(children.terminated > 0, 0.0, expected)
+  return expected, weight, boot, value_fn(THETA, children.obs)
 
 
 def test_lookahead_values_follow_the_policy_mean_then_the_critic():
@@ -337,26 +382,14 @@ def test_lookahead_values_follow_the_policy_mean_then_the_critic():
   t = jax.device_get(out.tree)
   gamma = config.discount
   children = jax.tree.map(lambda x: x[:, 0], t.states)  # the root's K stepped children
-  state, total, weight = children, 0.0, 1.0
-  alive = np.asarray(children.done) == 0
-  boot = np.ones_like(alive)
-  for _ in range(2):
-    new = jax.vmap(jax.vmap(ENV.step))(state, policy_fn(THETA, state.obs)[0])
-    total = total + np.where(alive, weight * np.asarray(new.reward), 0.0)
-    weight = np.where(alive, weight * gamma, weight)
-    stopped = alive & (np.asarray(new.done) > 0)
-    boot = np.where(stopped, np.asarray(new.terminated) == 0, boot)
-    state = jax.tree.map(functools.partial(_keep_where, alive), new, state)
-    alive = alive & ~stopped
-  expected = total + np.where(boot, weight * np.asarray(value_fn(THETA, state.obs)), 0.0)
-  expected = np.where(np.asarray(children.terminated) > 0, 0.0, expected)
+  expected, weight, boot, children_values = jax.device_get(_lookahead_by_hand(children, gamma))
   np.testing.assert_allclose(t.children_values[:, 0], expected, rtol=1e-5, atol=1e-6)
   # children truncated at once (v(s')), rollouts truncated after one step, full two-step ones
   np.testing.assert_allclose(np.unique(weight), [gamma**2, gamma, 1.0], rtol=1e-6)
   assert boot.all()  # nothing terminates near the origin: every value bootstraps
   plain = run(dataclasses.replace(config, lookahead=0), roots)
   np.testing.assert_allclose(
-    plain.tree.children_values[:, 0], value_fn(THETA, children.obs), rtol=1e-6, atol=1e-7
+    plain.tree.children_values[:, 0], children_values, rtol=1e-6, atol=1e-7
   )
 
 
@@ -448,9 +481,10 @@ def test_make_search_fn_traces_once():
   rng = np.random.default_rng(0)
   shapes = jax.eval_shape(net.init, key(0))
   params = jax.tree.map(lambda x: rng.normal(0.0, 0.5, x.shape).astype(x.dtype), shapes)
-  stats = normalizer.init(ENV.observation_size)
+  # On the host: eager updates of the statistics would each compile a kernel.
+  stats = jax.tree.map(np.asarray, normalizer.init(ENV.observation_size))
   config = SearchConfig(num_simulations=8, num_actions=4, dirichlet_weight=0.0)
-  traced = jax.jit(chex.assert_max_traces(search_lib.make_search_fn(ENV, net, config), n=1))
+  traced = fast_jit(chex.assert_max_traces(search_lib.make_search_fn(ENV, net, config), n=1))
   for seed in range(3):
     roots = make_roots(seed)
     stats = normalizer.RunningStats(stats.count + 1.0, stats.mean + 0.1, stats.m2 + 0.5)
@@ -520,7 +554,7 @@ def test_decision_temperature():
   config = SearchConfig(num_simulations=16, num_actions=8)  # threshold, tau = 5
   tree = jax.tree.map(lambda x: jnp.asarray(x[:1]), out.tree)
   keys = jax.random.split(key(1), 4000)
-  decide = jax.jit(jax.vmap(lambda t, k: search_lib._decide(tree, t, k, config)[0], (None, 0)))
+  decide = fast_jit(jax.vmap(lambda t, k: search_lib._decide(tree, t, k, config)[0], (None, 0)))
   visits = out.visits[0]
   # While time < tau the child is sampled with probability N_k / N.
   early = np.bincount(np.asarray(decide(jnp.array([4]), keys))[:, 0], minlength=8)
@@ -580,7 +614,9 @@ def test_env_step_account_matches_the_search(expand, storage, lookahead, steps, 
     counter["states"] += states.obs.shape[0] * states.obs.shape[1]
     return jax.vmap(jax.vmap(step_fn))(states, actions)
 
-  roots = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
+  # Abstract roots and key: only the trace is counted, nothing runs.
+  prng_key = jax.ShapeDtypeStruct((2,), jnp.uint32)  # a PRNGKey
+  roots = jax.eval_shape(lambda k: jax.vmap(env.reset)(jax.random.split(k, 3)), prng_key)
   policy = lambda obs: (jnp.zeros(obs.shape[:-1] + (2,)), jnp.ones(obs.shape[:-1] + (2,)))
   value = lambda obs: jnp.zeros(obs.shape[:-1])
   monkeypatch.setattr(search_lib, "_step", lambda _, s, a: counting_step(s, a))
@@ -588,7 +624,7 @@ def test_env_step_account_matches_the_search(expand, storage, lookahead, steps, 
   jax.eval_shape(
     lambda r, k: search_lib.search(policy, value, step_fn, r, k, config),
     roots,
-    jax.random.PRNGKey(1),
+    prng_key,
   )
   rounds = config.num_rounds
   root_calls = 0 if config.lazy else 1 + lookahead
@@ -628,9 +664,6 @@ def test_lookahead_handles_zero_size_state_leaves():
   """An MJX state carries zero-size leaves (brax's contact arrays of a task without contacts):
   lookahead's reshape of the children must keep them, and give the same values."""
   env = envs.load("point")
-  roots = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 6))
-  states = jax.tree.map(lambda x: x.reshape((2, 3) + x.shape[1:]), roots)  # [B=2, M=3]
-  padded = states.replace(core=(states.core, jnp.zeros((2, 3, 0, 4))))
 
   def padded_step(state, action):
     new = env.step(state.replace(core=state.core[0]), action)
@@ -639,9 +672,18 @@ def test_lookahead_handles_zero_size_state_leaves():
   a = env.action_size
   policy = lambda obs: (0.3 * jnp.ones(obs.shape[:-1] + (a,)), jnp.ones(obs.shape[:-1] + (a,)))
   value = lambda obs: jnp.sum(obs, axis=-1)
-  finite = jnp.ones((2, 3), bool)
-  want = search_lib.lookahead_value(policy, env.step, value, 0.9, 2, states, finite)
-  got = search_lib.lookahead_value(policy, padded_step, value, 0.9, 2, padded, finite)
+
+  @fast_jit
+  def both(key):  # one program (eagerly, each op would compile its own)
+    roots = jax.vmap(env.reset)(jax.random.split(key, 6))
+    states = jax.tree.map(lambda x: x.reshape((2, 3) + x.shape[1:]), roots)  # [B=2, M=3]
+    padded = states.replace(core=(states.core, jnp.zeros((2, 3, 0, 4))))
+    finite = jnp.ones((2, 3), bool)
+    want = search_lib.lookahead_value(policy, env.step, value, 0.9, 2, states, finite)
+    got = search_lib.lookahead_value(policy, padded_step, value, 0.9, 2, padded, finite)
+    return want, got
+
+  want, got = jax.device_get(both(jax.random.PRNGKey(0)))
   np.testing.assert_allclose(got, want, rtol=1e-6)
   assert got.shape == (2, 3)
 
