@@ -5,9 +5,11 @@ clear line.
 
 The multi-device checks need 4 CPU devices, which XLA only makes when
 XLA_FLAGS=--xla_force_host_platform_device_count=4 is set before jax starts; this pytest process
-has jax running already, so they run in a subprocess: this file run as a script (`_worker`,
-`_collectives_worker`), or `python -m tpo_jax.train` as two processes of one jax.distributed run.
-Every subprocess has a timeout, so a hang fails the test.
+has jax running already, so they run in a subprocess: this file run as a script (one process,
+`_worker` then `_collectives_worker`, so the 4-device program compiles once), or
+`python -m tpo_jax.train` as two processes of one jax.distributed run. The subprocesses compile
+with LLVM's cheap optimisation level (`FAST_COMPILE_FLAGS`: the same HLO, compiled faster; these
+runs are a few milliseconds of compute). Every subprocess has a timeout, so a hang fails the test.
 """
 
 import json
@@ -28,6 +30,8 @@ from tpo_jax import config as config_lib
 from tpo_jax import envs, parallel, train_step
 
 NUM_DEVICES = 4
+# XLA CPU's backend (LLVM) at its cheap level in every subprocess: the same HLO, compiled faster.
+FAST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 # Both phases, episodes that end (and auto-reset) inside the run, P = 2 parallel simulations.
 # 4 iterations of 8 envs x 8 steps: 2 PPO, then 2 TPO.
 SMALL = dict(
@@ -116,7 +120,7 @@ def _run_worker(args: list[str], num_devices: int = NUM_DEVICES, timeout: int = 
   """This file run as a script on `num_devices` forced CPU devices; returns the finished process."""
   flags = os.environ.get("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
   env = child_env(
-    XLA_FLAGS=f"{flags} --xla_force_host_platform_device_count={num_devices}",
+    XLA_FLAGS=f"{flags} {FAST_COMPILE_FLAGS} --xla_force_host_platform_device_count={num_devices}",
     JAX_DEFAULT_MATMUL_PRECISION="highest",
   )
   done = subprocess.run(
@@ -140,15 +144,19 @@ def _worker(out_dir: str) -> dict:
   assert jax.device_count() == NUM_DEVICES, jax.devices()
   env = envs.load("point", SMALL["episode_length"])
   key = jax.random.PRNGKey(0)
+  targets = {}  # num_devices -> (a fresh state, the layout): one init program per mesh
 
   def restore_onto(path, num_devices):
     """The checkpoint at `path` restored onto a mesh of `num_devices`, and that mesh's layout."""
     c = _config(num_devices=num_devices)
-    init_fn, step_fn = train_step.make_train_step(c, env)
-    init_fn, _, shardings = parallel.jit_train_step(
-      init_fn, step_fn, key, parallel.make_mesh(num_devices)
-    )
-    state, _ = checkpoint.restore(path, init_fn(key), train._expected_meta(c, env))
+    if num_devices not in targets:
+      init_fn, step_fn = train_step.make_train_step(c, env)
+      init_fn, _, shardings = parallel.jit_train_step(
+        init_fn, step_fn, key, parallel.make_mesh(num_devices)
+      )
+      targets[num_devices] = (init_fn(key), shardings)
+    target, shardings = targets[num_devices]
+    state, _ = checkpoint.restore(path, target, train._expected_meta(c, env))
     return state, shardings
 
   finals = {}
@@ -207,12 +215,19 @@ def _worker(out_dir: str) -> dict:
 
 
 @pytest.fixture(scope="module")
-def four_devices(tmp_path_factory):
+def worker(tmp_path_factory):
+  """One 4-device subprocess: `_worker`'s runs, then `_collectives_worker`'s compiled program."""
   out_dir = tmp_path_factory.mktemp("parallel")
   done = _run_worker(["train", str(out_dir)])
   # train() names its mesh: the first run really split its 8 envs over 4 devices.
   assert f"{NUM_DEVICES} device(s) (cpu; 1 process(es)), 2 envs per device" in done.stdout
-  return {**json.loads(done.stdout.strip().splitlines()[-1]), "out_dir": str(out_dir)}
+  runs, compiled = json.loads(done.stdout.strip().splitlines()[-1])
+  return {**runs, "out_dir": str(out_dir)}, compiled
+
+
+@pytest.fixture(scope="module")
+def four_devices(worker):
+  return worker[0]
 
 
 def test_four_devices_equal_one_device_on_the_same_global_batch(four_devices):
@@ -291,19 +306,23 @@ def _scoped(fn, name):
   return wrapped
 
 
-def _collectives_worker() -> dict:
-  """Compiles the train step (both phases, as train.py does) for 4 devices; reads its HLO.
-
-  The search and the SGD are traced under named scopes, so each collective is attributed to the
-  part of the program it is in. Returns what the tests check (JSON-friendly).
-  """
+def _add_scopes() -> None:
+  """Traces the search and the SGD under named scopes from now on (in this process), so each
+  collective of a compiled program is attributed to the part of the program it is in."""
   from tpo_jax import search
 
-  assert jax.device_count() == NUM_DEVICES, jax.devices()
   make_search_fn = search.make_search_fn
   search.make_search_fn = lambda *a, **k: _scoped(make_search_fn(*a, **k), SEARCH_SCOPE)
   train_step._sgd = _scoped(train_step._sgd, SGD_SCOPE)
 
+
+def _collectives_worker() -> dict:
+  """Compiles the train step (both phases, as train.py does) for 4 devices; reads its HLO.
+
+  Run after `_add_scopes` (and, in the worker, after `_worker`'s 4-device run of the same
+  program, which the compile cache then serves). Returns what the tests check (JSON-friendly).
+  """
+  assert jax.device_count() == NUM_DEVICES, jax.devices()
   c = _config()
   env = envs.load("point", c.episode_length)
   init_fn, step_fn = train_step.make_train_step(c, env)
@@ -350,9 +369,8 @@ def _collectives_worker() -> dict:
 
 
 @pytest.fixture(scope="module")
-def compiled_four_devices():
-  done = _run_worker(["collectives"])
-  return json.loads(done.stdout.strip().splitlines()[-1])
+def compiled_four_devices(worker):
+  return worker[1]
 
 
 def _part(collective: dict) -> str:
@@ -458,8 +476,9 @@ def _two_processes(run_dir, log_dir, flags, timeout) -> list[tuple[int, str, str
   """
   port, procs, logs = _free_port(), [], []
   for rank in (0, 1):
+    xla_flags = f"--xla_cpu_multi_thread_eigen=false {FAST_COMPILE_FLAGS}"
     env = child_env(
-      XLA_FLAGS="--xla_cpu_multi_thread_eigen=false --xla_force_host_platform_device_count=2",
+      XLA_FLAGS=f"{xla_flags} --xla_force_host_platform_device_count=2",
       JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
       JAX_NUM_PROCESSES="2",
       JAX_PROCESS_ID=str(rank),
@@ -540,7 +559,6 @@ def test_two_processes_share_one_run_directory(tmp_path):
 
 
 if __name__ == "__main__":
-  if sys.argv[1] == "collectives":
-    print(json.dumps(_collectives_worker()))
-  else:
-    print(json.dumps(_worker(sys.argv[2])))
+  _add_scopes()  # the scopes change no computation: _worker's runs are the same
+  runs = _worker(sys.argv[2])
+  print(json.dumps([runs, _collectives_worker()]))
