@@ -350,7 +350,9 @@ def scratch(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def checked(scratch):
-  return check_commands(COMMANDS, *scratch)
+  """{where: why not} of the docs' commands and (by command) of BROKEN's, from one child."""
+  broken = [(command, _split(command)[0], {}) for command in BROKEN]
+  return check_commands(COMMANDS + broken, *scratch)
 
 
 def _param(where, words):
@@ -399,11 +401,11 @@ BROKEN = {
 }
 
 
-def test_a_broken_command_fails(scratch):
+def test_a_broken_command_fails(checked):
   """What would fail as printed fails here, saying why: an unknown flag or target, a missing
-  spec, config file or checkpoint, a bad value."""
-  commands = [(command, _split(command)[0], {}) for command in BROKEN]
-  problems = check_commands(commands, *scratch)
+  spec, config file or checkpoint, a bad value (checked in the docs' commands' child, after
+  them)."""
+  problems = checked
   for command, words in BROKEN.items():
     assert words in problems[command], (command, problems[command])
 

@@ -26,8 +26,10 @@ class _ExplodingPoint(envs.PointEnv):
 def test_nonfinite_env_is_reset_alone_and_counted():
   env = _ExplodingPoint(episode_length=100)
   num_envs = 4
-  state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), num_envs))
-  stats = normalizer.update(normalizer.init(2), state.obs)
+  state = jax.jit(lambda k: jax.vmap(env.reset)(jax.random.split(k, num_envs)))(
+    jax.random.PRNGKey(0)
+  )
+  stats = jax.jit(lambda obs: normalizer.update(normalizer.init(2), obs))(state.obs)
 
   def act(key, obs, s):  # env 0 runs off to +inf; the others stay still
     push = jnp.zeros((num_envs, 2)).at[0].set(1.0)
@@ -49,13 +51,16 @@ def test_search_stats_stay_finite_on_exploding_physics():
 
   env = _ExplodingPoint(episode_length=100)
   nets = networks.make_networks(2, 2)
-  params = nets.init(jax.random.PRNGKey(0))
-  root = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(1), 3))
-  root = root.replace(core=root.core.at[0].set(1.4), obs=root.obs.at[0].set(1.4))  # near the edge
   fn = search.make_search_fn(env, nets, search.SearchConfig(num_simulations=8, num_actions=4))
-  out = jax.jit(fn)(
-    params, normalizer.update(normalizer.init(2), root.obs), root, jax.random.PRNGKey(2)
-  )
+
+  @jax.jit
+  def searched():  # the set-up inside the one program (eagerly, each op compiles its own)
+    params = nets.init(jax.random.PRNGKey(0))
+    root = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(1), 3))
+    root = root.replace(core=root.core.at[0].set(1.4), obs=root.obs.at[0].set(1.4))  # the edge
+    return fn(params, normalizer.update(normalizer.init(2), root.obs), root, jax.random.PRNGKey(2))
+
+  out = searched()
   for name in ("action", "mean", "std", "root_value", "children_q"):
     assert np.all(np.isfinite(getattr(out, name))), name
 
