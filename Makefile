@@ -67,10 +67,10 @@ train: $(STAMP) $(GPU_CHECK)
 test: $(STAMP)
 	$(BIN)/ruff check tpo_jax tests benchmarks experiments
 	$(BIN)/ruff format --check tpo_jax tests benchmarks experiments
-	$(BIN)/python -m pytest -n auto --dist loadfile
+	$(BIN)/python -m pytest -n auto --dist loadfile --no-loadscope-reorder
 
 test-all: $(STAMP)
-	$(BIN)/python -m pytest -n auto --dist loadfile -m "slow or not slow"
+	$(BIN)/python -m pytest -n auto --dist loadfile --no-loadscope-reorder -m "slow or not slow"
 
 lint: $(STAMP)
 	$(BIN)/ruff check tpo_jax tests benchmarks experiments

@@ -1,4 +1,4 @@
-"""Shared by test_evaluate, test_sweep and test_reliability: compile cheaply for one module.
+"""Compile cheaply for one module (test_evaluate, test_sweep, test_reliability, test_envs).
 
 XLA CPU's compile of a train step or an MJX episode is mostly LLVM's optimisation passes; these
 tests run their programs for milliseconds, so `jax_disable_most_optimizations` (LLVM's cheap
