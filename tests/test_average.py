@@ -1,6 +1,8 @@
 """policy_average: a moving average of the parameters, kept beside them and evaluated, never read
 by training; checkpoints with and without one restore into runs with and without one."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -52,10 +54,21 @@ def _trajectory(config):
   return state, params
 
 
+DECAY = 0.75
+
+
+@functools.cache
+def _trajectories():
+  """{policy_average: (config, final state, each iteration's parameters)} of the runs without and
+  with an average: the formula test's, whose final states are also the checkpoints below."""
+  configs = {0.0: _config(), DECAY: _config(policy_average=DECAY)}
+  return {decay: (c, *_trajectory(c)) for decay, c in configs.items()}
+
+
 def test_the_average_follows_its_formula_and_leaves_training_unchanged():
-  decay = 0.75
-  plain, plain_params = _trajectory(_config())
-  kept, kept_params = _trajectory(_config(policy_average=decay))
+  decay = DECAY
+  _, plain, plain_params = _trajectories()[0.0]
+  _, kept, kept_params = _trajectories()[decay]
   assert plain.average is None
   for a, b in zip(jax.tree.leaves(plain_params), jax.tree.leaves(kept_params), strict=True):
     np.testing.assert_array_equal(a, b)  # bit for bit, through both phases
@@ -95,13 +108,17 @@ def test_the_evaluator_scores_the_average_on_the_same_episodes():
   assert "eval_avg/return" not in plain
 
 
-def _trained(config, steps=2):
-  env = envs.load("point", config.episode_length)
-  init_fn, step_fn = train_step.make_train_step(config, env, ("ppo",))
-  state = jax.jit(init_fn)(jax.random.PRNGKey(0))
-  for _ in range(steps):
-    state, _ = jax.jit(step_fn)(state, jnp.asarray(False))
-  return env, state
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory):
+  """{policy_average: (config, trained state, its checkpoints folder)}: the final states of the
+  formula test's runs (both phases), saved once for the tests below (restoring reads a
+  checkpoint and never writes it)."""
+  out = {}
+  for decay, (config, state, _) in _trajectories().items():
+    env = envs.load("point", config.episode_length)
+    folder = tmp_path_factory.mktemp(f"saved-{decay}")
+    out[decay] = (config, state, _save(folder, config, state, env))
+  return out
 
 
 def _save(tmp_path, config, state, env):
@@ -120,14 +137,12 @@ def _restored(config, source):
   return state
 
 
-@pytest.mark.parametrize("saved_with", [0.0, 0.9])
+@pytest.mark.parametrize("saved_with", [0.0, DECAY])
 @pytest.mark.parametrize("run_with", [0.0, 0.9])
 def test_checkpoints_with_and_without_an_average_restore_into_either_run(
-  tmp_path, saved_with, run_with
+  saved, saved_with, run_with
 ):
-  saved_config = _config(policy_average=saved_with)
-  env, state = _trained(saved_config)
-  source = _save(tmp_path, saved_config, state, env)
+  _, state, source = saved[saved_with]
   raw, _ = checkpoint.restore_raw(source)
   # Off, a checkpoint has the layout of one saved before the option existed (tests/data/*).
   assert set(raw) == set(OLD_LAYOUT) | ({"average"} if saved_with > 0 else set())
@@ -142,20 +157,20 @@ def test_checkpoints_with_and_without_an_average_restore_into_either_run(
       np.testing.assert_array_equal(a, b)
 
 
-def test_load_agent_gives_the_average_where_the_checkpoint_keeps_one(tmp_path):
+def test_load_agent_gives_the_average_where_the_checkpoint_keeps_one(saved):
+  import os
+
   from tpo_jax import agent
 
-  c = _config(policy_average=0.9)
-  env, state = _trained(c)
-  _save(tmp_path / "kept", c, state, env)
-  averaged = agent.load_agent(str(tmp_path / "kept"), averaged=True)
-  trained = agent.load_agent(str(tmp_path / "kept"))
+  _, state, kept = saved[DECAY]
+  kept = os.path.dirname(kept)  # the run folder of its checkpoints
+  averaged = agent.load_agent(kept, averaged=True)
+  trained = agent.load_agent(kept)
   for a, b in zip(jax.tree.leaves(averaged.params), jax.tree.leaves(state.average), strict=True):
     np.testing.assert_array_equal(a, b)
   for a, b in zip(jax.tree.leaves(trained.params), jax.tree.leaves(state.params), strict=True):
     np.testing.assert_array_equal(a, b)
-  plain = _config()
-  env, state = _trained(plain)
-  _save(tmp_path / "none", plain, state, env)
+  plain, _, none = saved[0.0]
+  assert plain == _config()  # a run without the option
   with pytest.raises(checkpoint.CheckpointError, match="keeps no parameter average"):
-    agent.load_agent(str(tmp_path / "none"), averaged=True)
+    agent.load_agent(os.path.dirname(none), averaged=True)

@@ -1,5 +1,6 @@
 """Checkpoints: exact round trips, agent.load_policy, clear refusals, surviving SIGKILL."""
 
+import functools
 import json
 import os
 import signal
@@ -51,14 +52,15 @@ def _cli(tmp_path, *args, **kwargs):
   )
 
 
-def _state_and_config(**overrides):
-  c = config_lib.make(
-    "point", overrides={"num_envs": 8, "unroll_length": 8, "minibatch_size": 32, **overrides}
-  )
+@functools.cache
+def _state_and_config():
+  """(config, env, init_fn, state after one PPO iteration), built once for the module's tests
+  (each only reads them: jax arrays are immutable)."""
+  c = config_lib.make("point", overrides={"num_envs": 8, "unroll_length": 8, "minibatch_size": 32})
   env = envs.load("point", c.episode_length)
   init_fn, step_fn = train_step.make_train_step(c, env, ("ppo",))
-  state = jax.jit(init_fn)(jax.random.PRNGKey(0))
-  state, _ = jax.jit(step_fn)(state, jnp.asarray(False))
+  init_fn = jax.jit(init_fn)
+  state, _ = jax.jit(step_fn)(init_fn(jax.random.PRNGKey(0)), jnp.asarray(False))
   return c, env, init_fn, state
 
 
@@ -71,7 +73,7 @@ def test_round_trip_restores_the_full_state(tmp_path):
   ck = checkpoint.Checkpointer(str(tmp_path / "checkpoints"))
   ck.save(1, state, {**_meta(c, env), "config": c.to_dict()})
   ck.close()
-  fresh = jax.jit(init_fn)(jax.random.PRNGKey(7))
+  fresh = init_fn(jax.random.PRNGKey(7))
   restored, meta = checkpoint.restore(str(tmp_path), fresh, _meta(c, env))
   # The metadata comes back as saved, plus the step and format the Checkpointer adds.
   assert meta["step"] == 1 and meta["format_version"] == checkpoint.FORMAT_VERSION
@@ -178,10 +180,20 @@ def _final_params(run_dir):
   return raw["params"], meta
 
 
-def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
+def _main(capsys, *args):
+  """`python -m tpo_jax.train SMALL --run_dir DIR ARGS` in this process: (rc, out, err)."""
+  rc = train.main([*SMALL, *args])
+  out, err = capsys.readouterr()
+  return rc, out, err
+
+
+def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path, capsys):
   steps = ["--total_steps", str(8 * 8 * 60), "--checkpoint_every", "5", "--mode", "ppo"]
-  full = _cli(tmp_path, *steps, "--name", "full")
-  assert full.returncode == 0, full.stderr[-2000:]
+  # The uninterrupted run and the refused restart run in this process (the same program as the
+  # children's: it also fills the compile cache they read); the killed run and its resume are
+  # children.
+  rc, _, err = _main(capsys, "--run_dir", str(tmp_path), *steps, "--name", "full")
+  assert rc == 0, err[-2000:]
   first = tmp_path / "killed" / "checkpoints" / "5" / "commit_success.txt"
   rc, _, _ = interrupt_train(
     *SMALL,
@@ -197,8 +209,8 @@ def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
   last = checkpoint.latest_complete(str(tmp_path / "killed" / "checkpoints"))
   assert last is not None and last < 60, "the kill came too late to test anything"
   # Starting again without --resume is refused; with it, the run continues.
-  again = _cli(tmp_path, *steps, "--name", "killed")
-  assert again.returncode == 2 and "--resume --name killed" in again.stderr
+  rc, _, err = _main(capsys, "--run_dir", str(tmp_path), *steps, "--name", "killed")
+  assert rc == 2 and "--resume --name killed" in err
   resumed = _cli(tmp_path, *steps, "--name", "killed", "--resume")
   assert resumed.returncode == 0, resumed.stderr[-2000:]
   a, meta_a = _final_params(tmp_path / "full")

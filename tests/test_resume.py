@@ -32,6 +32,10 @@ SMALL = [
   "2",
   "--checkpoint_every",
   "1",
+  # A PPO run keeps no rollout; M = 0 makes the finished run below a PPO checkpoint of another
+  # replay size than the TPO runs' (M = 2), for the restore test.
+  "--replay_iterations",
+  "0",
   "--no-progress",
 ]
 IT = 8 * 8  # env steps per iteration
@@ -225,11 +229,21 @@ def test_resume_falls_back_to_the_newest_intact_checkpoint(run, capsys):
 
 
 @pytest.mark.parametrize("seeds", ["1", "2"])
-def test_tpo_restores_a_ppo_checkpoint_saved_with_another_replay_size(tmp_path, capsys, seeds):
-  # The PPO run keeps M = 0 (a buffer of one empty slot); the TPO run replays M = 2.
-  common = [*SMALL, "--num_seeds", seeds, "--run_dir", str(tmp_path)]
-  ppo = ["--mode", "ppo", "--replay_iterations", "0", "--total_steps", str(IT), "--name", "p"]
-  assert _main(capsys, *common, *ppo)[0] == 0
+def test_tpo_restores_a_ppo_checkpoint_saved_with_another_replay_size(
+  finished, tmp_path, capsys, seeds
+):
+  # The PPO run keeps M = 0 (a buffer of one empty slot); the TPO run replays M = 2. The search
+  # of the mode-tpo test below (S = K = 2: its program with one seed), no evaluation.
+  search = ["--num_simulations", "2", "--num_actions", "2", "--num_evals", "0"]
+  common = [*SMALL, *search, "--num_seeds", seeds, "--run_dir", str(tmp_path)]
+  if seeds == "1":  # the module's finished PPO run (M = 0, 3 iterations)
+    shutil.copytree(finished / "r", tmp_path / "p")
+    start = 3
+  else:
+    ppo = ["--mode", "ppo", "--replay_iterations", "0", "--total_steps", str(IT), "--name", "p"]
+    assert _main(capsys, *common, *ppo)[0] == 0
+    start = 1
+  assert json.load(open(tmp_path / "p" / "config.json"))["replay_iterations"] == 0
   rc, out, err = _main(
     capsys,
     *common,
@@ -240,12 +254,12 @@ def test_tpo_restores_a_ppo_checkpoint_saved_with_another_replay_size(tmp_path, 
     "--replay_iterations",
     "2",
     "--total_steps",
-    str(3 * IT),
+    str((start + 2) * IT),
     "--name",
     "t",
   )
   assert rc == 0, err
-  assert [r["train/iteration"] for r in _rows(tmp_path / "t")] == [2, 3]
+  assert [r["train/iteration"] for r in _rows(tmp_path / "t")] == [start + 1, start + 2]
   state = checkpoint.restore_raw(str(tmp_path / "t" / "checkpoints"))[0]
   valid = state["replay"]["valid"]
   assert valid.shape == ((3,) if seeds == "1" else (2, 3))
@@ -385,6 +399,8 @@ def test_a_full_disk_during_a_save_keeps_the_previous_step(tmp_path, monkeypatch
       "unroll_length": 8,
       "num_evals": 0,
       "minibatch_size": 32,
+      "num_epochs": 1,  # SMALL's two: the program of the runs above
+      "replay_iterations": 0,
       "checkpoint_every": 1,
       "run_dir": str(tmp_path),
     },
@@ -430,6 +446,8 @@ def test_the_progress_bar_shows_sps_once_known(tmp_path, capsys):
       "unroll_length": 8,
       "num_evals": 0,
       "minibatch_size": 32,
+      "num_epochs": 1,  # SMALL's two: the program of the runs above
+      "replay_iterations": 0,
       "total_steps": 2 * IT,
       "checkpoint_every": 100,
       "run_dir": str(tmp_path),
@@ -506,6 +524,8 @@ def test_mode_tpo_keeps_its_switch_checkpoint_prints_plain_lines_and_the_tpo_est
     "2",
     "--num_actions",
     "2",
+    "--replay_iterations",
+    "2",  # the restore test's TPO program
     "--max_to_keep",
     "1",
     "--total_steps",

@@ -1,6 +1,7 @@
 """The jitted train step on the tiny env: it learns, is traced once, and is deterministic."""
 
 import dataclasses
+import functools
 import json
 import os
 
@@ -27,11 +28,27 @@ def _point_config(**overrides):
   return config_lib.make("point", overrides={**base, **overrides})
 
 
-def _run(config, phases=("ppo",), iterations=None, seed=0):
+@functools.cache
+def _compiled(config, phases):
   env = envs.load("point", config.episode_length)
   init_fn, step_fn = train_step.make_train_step(config, env, phases)
-  state = jax.jit(init_fn)(jax.random.PRNGKey(seed))
-  step_fn = jax.jit(step_fn)
+  return env, jax.jit(init_fn), jax.jit(step_fn)
+
+
+def _programs(config, phases=("ppo",)):
+  """(env, jitted init_fn, jitted step_fn) of `config`, shared by every test of this module that
+  asks for the same program: jit caches per function object, so a test that builds its own step
+  traces and lowers it again (seconds on CPU) even where the persistent cache spares the compile.
+  The programs read total_steps and switch_ratio only through step_scale (anneal_learning_rate),
+  so without annealing, configs that differ only there share one program."""
+  if not config.anneal_learning_rate:
+    config = dataclasses.replace(config, total_steps=16 * 16 * 12, switch_ratio=0.5)
+  return _compiled(config, tuple(phases))
+
+
+def _run(config, phases=("ppo",), iterations=None, seed=0):
+  _, init_fn, step_fn = _programs(config, phases)
+  state = init_fn(jax.random.PRNGKey(seed))
   history = []
   for it in range(iterations or config.num_iterations):
     state, metrics = step_fn(state, jnp.asarray(it >= config.switch_iteration))
@@ -52,8 +69,12 @@ def test_ppo_learns_the_point_env():
 def test_same_seed_same_metrics():
   c = _point_config(total_steps=16 * 16 * 3)
   _, a = _run(c)
-  _, b = _run(c)
-  for ma, mb in zip(a, b, strict=True):
+  # A second program of the same config: the same metrics, bit for bit.
+  env = envs.load("point", c.episode_length)
+  init_fn, step_fn = train_step.make_train_step(c, env, ("ppo",))
+  state, step_fn = jax.jit(init_fn)(jax.random.PRNGKey(0)), jax.jit(step_fn)
+  for it, ma in enumerate(a):
+    state, mb = step_fn(state, jnp.asarray(it >= c.switch_iteration))
     for k in ma:
       np.testing.assert_array_equal(ma[k], mb[k], err_msg=k)
   _, other = _run(c, seed=1)
@@ -62,10 +83,10 @@ def test_same_seed_same_metrics():
 
 def test_train_step_is_traced_once():
   c = _point_config(total_steps=16 * 16 * 4)
-  env = envs.load("point", c.episode_length)
-  init_fn, step_fn = train_step.make_train_step(c, env, ("ppo",))
+  env, init_fn, _ = _programs(c)
+  _, step_fn = train_step.make_train_step(c, env, ("ppo",))
   step_fn = jax.jit(chex.assert_max_traces(step_fn, n=1))
-  state = jax.jit(init_fn)(jax.random.PRNGKey(0))
+  state = init_fn(jax.random.PRNGKey(0))
   for _ in range(4):
     state, _ = step_fn(state, jnp.asarray(False))
   chex.clear_trace_counter()
@@ -79,9 +100,9 @@ def test_seeds_vmap_in_one_program():
   states = jax.jit(jax.vmap(init_fn))(keys)
   states, metrics = jax.jit(jax.vmap(step_fn, in_axes=(0, None)))(states, jnp.asarray(False))
   assert metrics["ppo/policy_loss"].shape == (3,)
-  # Seed 0 of the vmapped run equals a run of that key alone.
-  single = jax.jit(init_fn)(keys[0])
-  single, m0 = jax.jit(step_fn)(single, jnp.asarray(False))
+  # Seed 0 of the vmapped run equals a run of that key alone (the module's program of c).
+  _, single_init, single_step = _programs(c)
+  single, m0 = single_step(single_init(keys[0]), jnp.asarray(False))
   np.testing.assert_allclose(metrics["ppo/policy_loss"][0], m0["ppo/policy_loss"], rtol=1e-5)
 
 
@@ -93,9 +114,8 @@ def test_every_seed_is_evaluated_on_the_same_episodes():
 
   def per_seed(eval_seed, train_seed):
     c = _point_config(num_seeds=2, eval_seed=eval_seed, seed=train_seed, num_eval_envs=8)
-    env = envs.load("point", c.episode_length)
-    init_fn, _ = train_step.make_train_step(c, env, ("ppo",))
-    one = jax.jit(init_fn)(jax.random.PRNGKey(0))
+    env, init_fn, _ = _programs(_point_config())  # init_fn reads neither seeds nor eval settings
+    one = init_fn(jax.random.PRNGKey(0))
     twins = jax.tree.map(lambda x: jnp.stack([x, x]), one)  # two seeds with equal policies
     return np.asarray(train_cli._make_evaluator(c, env)(twins)["eval/return"])
 
@@ -152,10 +172,10 @@ def test_the_switch_notes_a_critic_that_explains_little():
 
 def test_combined_step_traced_once_per_phase_configuration():
   c = _tpo_config(total_steps=16 * 16 * 4)
-  env = envs.load("point", c.episode_length)
-  init_fn, step_fn = train_step.make_train_step(c, env, ("ppo", "tpo"))
+  env, init_fn, _ = _programs(c, ("ppo", "tpo"))
+  _, step_fn = train_step.make_train_step(c, env, ("ppo", "tpo"))
   step_fn = jax.jit(chex.assert_max_traces(step_fn, n=1))
-  state = jax.jit(init_fn)(jax.random.PRNGKey(0))
+  state = init_fn(jax.random.PRNGKey(0))
   for use_search in (False, True, False, True):  # switching phase does not retrace
     state, _ = step_fn(state, jnp.asarray(use_search))
   chex.clear_trace_counter()
@@ -167,9 +187,7 @@ def _tpo_gain_on_point(**overrides):
   from tpo_jax import rollout
 
   c = _tpo_config(total_steps=16 * 16 * 12, switch_ratio=0.5, **overrides)
-  env = envs.load("point", c.episode_length)
-  init_fn, step_fn = train_step.make_train_step(c, env, ("ppo", "tpo"))
-  step_fn = jax.jit(step_fn)
+  env, init_fn, step_fn = _programs(c, ("ppo", "tpo"))
   nets = train_step.make_networks(c, env)
 
   @jax.jit
@@ -177,7 +195,7 @@ def _tpo_gain_on_point(**overrides):
     act = lambda k, obs, s: (nets.policy(state.params, obs)[0], {})
     return rollout.evaluate(env, act, state.obs_stats, jax.random.PRNGKey(99), 32)["eval/return"]
 
-  state = jax.jit(init_fn)(jax.random.PRNGKey(0))
+  state = init_fn(jax.random.PRNGKey(0))
   for _ in range(c.switch_iteration):  # a lightly trained PPO policy: the "checkpoint"
     state, _ = step_fn(state, jnp.asarray(False))
   before = float(eval_return(state))
@@ -240,23 +258,29 @@ def test_replay_resized_keeps_the_newest_rollouts_in_order():
   assert empty.valid.tolist() == [0, 0, 0] and empty.obs.shape == (3, 1, 1, 1)
 
 
+def _replay_config():
+  return _tpo_config(total_steps=16 * 16 * 4, replay_iterations=1, tpo_ppo_coef=1.0)
+
+
+def _tpo_data(config, nets):
+  """train_step.tpo_data, jitted (op by op it takes seconds)."""
+  return jax.jit(functools.partial(train_step.tpo_data, config, nets))
+
+
 def test_replay_keeps_raw_observations_normalised_with_current_statistics():
   """A stored rollout must be seen through the statistics of the iteration that trains on it."""
   from tpo_jax import normalizer
 
-  c = _tpo_config(total_steps=16 * 16 * 4, replay_iterations=1)
-  env = envs.load("point", c.episode_length)
-  init_fn, step_fn = train_step.make_train_step(c, env, ("tpo",))
-  step_fn = jax.jit(step_fn)
-  state = jax.jit(init_fn)(jax.random.PRNGKey(0))
+  # The program of the next test (which adds the PPO term; the replay is the same).
+  c = _replay_config()
+  env, init_fn, step_fn = _programs(c, ("tpo",))
+  state = init_fn(jax.random.PRNGKey(0))
   first_obs = state.env_state.obs
   state, _ = step_fn(state, jnp.asarray(True))
   np.testing.assert_allclose(state.replay.obs[0, 0], first_obs)  # raw, not normalised
   state, _ = step_fn(state, jnp.asarray(True))
   nets = train_step.make_networks(c, env)
-  data = train_step.tpo_data(
-    c, nets, state.params, state.obs_stats, state.reward_stats, state.replay
-  )
+  data = _tpo_data(c, nets)(state.params, state.obs_stats, state.reward_stats, state.replay)
   np.testing.assert_allclose(
     data.obs[0, 0], normalizer.normalize(state.obs_stats, first_obs), rtol=1e-6
   )
@@ -270,47 +294,52 @@ def test_tpo_ppo_term_sees_the_current_rollout_with_the_searching_policy():
   from tpo_jax import rollout as rollout_lib
   from tpo_jax import search as search_lib
 
-  c = _tpo_config(total_steps=16 * 16 * 4, replay_iterations=1, tpo_ppo_coef=1.0)
-  env = envs.load("point", c.episode_length)
+  c = _replay_config()
+  env, init_fn, step_fn = _programs(c, ("tpo",))
   nets = train_step.make_networks(c, env)
-  init_fn, step_fn = train_step.make_train_step(c, env, ("tpo",))
-  state, metrics = jax.jit(step_fn)(jax.jit(init_fn)(jax.random.PRNGKey(0)), jnp.asarray(True))
+  state, metrics = step_fn(init_fn(jax.random.PRNGKey(0)), jnp.asarray(True))
   assert np.isfinite(float(metrics["tpo/ppo_surrogate"]))
 
   # The second iteration by hand: its rollout goes to slot 1, slot 0 is replayed.
-  search_fn = search_lib.make_search_fn(env, nets, c.search)
-  play = lambda state: rollout_lib.rollout(
-    env,
-    train_step.search_actor(c, nets, search_fn, state),
-    lambda obs: nets.value(state.params, obs),
-    state.obs_stats,
-    state.env_state,
-    state.episodes,
-    jax.random.PRNGKey(1),
-    c.unroll_length,
-  )[2]
-  tr = jax.jit(play)(state)
-  replay = state.replay.push(tr)
-  data = train_step.tpo_data(c, nets, state.params, state.obs_stats, state.reward_stats, replay, tr)
-  np.testing.assert_array_equal(data.ppo_weight[1], 1.0)
-  np.testing.assert_array_equal(data.ppo_weight[0], 0.0)
-  np.testing.assert_array_equal(data.action[1], tr.action)
-  mean, std = nets.policy(state.params, tr.obs)
-  np.testing.assert_allclose(
-    data.log_prob[1], networks_lib.gaussian_log_prob(mean, std, tr.action), rtol=1e-5
-  )
-  without = train_step.tpo_data(c, nets, state.params, state.obs_stats, state.reward_stats, replay)
-  np.testing.assert_array_equal(without.ppo_weight, 0.0)
-  # The term's advantages are GAE at tpo_ppo_gae_lambda (1 by default: the real discounted
-  # return less v(s)); the value targets keep the phase's gae_lambda.
   from tpo_jax import losses
   from tpo_jax import normalizer as normalizer_lib
 
-  rewards = train_step._scaled_rewards(c, state.reward_stats, replay.reward[1])
-  nv = nets.value(state.params, normalizer_lib.normalize(state.obs_stats, replay.next_obs[1]))
-  args = (rewards, data.value[1], nv, replay.terminated[1], replay.done[1], c.discount)
-  np.testing.assert_allclose(data.advantage[1], losses.gae(*args, 1.0)[0], rtol=1e-5, atol=1e-6)
-  np.testing.assert_allclose(data.target[1], losses.gae(*args, c.gae_lambda)[1], rtol=1e-5)
+  search_fn = search_lib.make_search_fn(env, nets, c.search)
+
+  @jax.jit
+  def by_hand(state):  # one program (op by op, the checks below take seconds)
+    tr = rollout_lib.rollout(
+      env,
+      train_step.search_actor(c, nets, search_fn, state),
+      lambda obs: nets.value(state.params, obs),
+      state.obs_stats,
+      state.env_state,
+      state.episodes,
+      jax.random.PRNGKey(1),
+      c.unroll_length,
+    )[2]
+    replay = state.replay.push(tr)
+    stats = (state.params, state.obs_stats, state.reward_stats, replay)
+    data = train_step.tpo_data(c, nets, *stats, tr)
+    without = train_step.tpo_data(c, nets, *stats)
+    mean, std = nets.policy(state.params, tr.obs)
+    log_prob = networks_lib.gaussian_log_prob(mean, std, tr.action)
+    # The term's advantages are GAE at tpo_ppo_gae_lambda (1 by default: the real discounted
+    # return less v(s)); the value targets keep the phase's gae_lambda.
+    rewards = train_step._scaled_rewards(c, state.reward_stats, replay.reward[1])
+    nv = nets.value(state.params, normalizer_lib.normalize(state.obs_stats, replay.next_obs[1]))
+    args = (rewards, data.value[1], nv, replay.terminated[1], replay.done[1], c.discount)
+    gae_1, gae_phase = losses.gae(*args, 1.0)[0], losses.gae(*args, c.gae_lambda)[1]
+    return tr, data, without, log_prob, gae_1, gae_phase
+
+  tr, data, without, log_prob, gae_1, gae_phase = by_hand(state)
+  np.testing.assert_array_equal(data.ppo_weight[1], 1.0)
+  np.testing.assert_array_equal(data.ppo_weight[0], 0.0)
+  np.testing.assert_array_equal(data.action[1], tr.action)
+  np.testing.assert_allclose(data.log_prob[1], log_prob, rtol=1e-5)
+  np.testing.assert_array_equal(without.ppo_weight, 0.0)
+  np.testing.assert_allclose(data.advantage[1], gae_1, rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(data.target[1], gae_phase, rtol=1e-5)
   assert c.tpo_ppo_gae_lambda == 1.0 and c.gae_lambda != 1.0
 
 
@@ -345,41 +374,46 @@ def test_mean_played_envs_play_the_policy_mean_and_keep_the_search_targets():
 
   c = _tpo_config(total_steps=16 * 16 * 2, mean_play_fraction=0.3)  # 16 envs: the first 4
   assert np.asarray(train_step.mean_played(c, 16)).tolist() == [True] * 4 + [False] * 12
-  env = envs.load("point", c.episode_length)
+  # The state of the other TPO tests' program: init_fn reads neither mean_play_fraction nor phases.
+  env, init_fn, _ = _programs(_tpo_config(), ("ppo", "tpo"))
   nets = train_step.make_networks(c, env)
-  init_fn, _ = train_step.make_train_step(c, env, ("tpo",))
-  state = jax.jit(init_fn)(jax.random.PRNGKey(0))
+  state = init_fn(jax.random.PRNGKey(0))
   search_fn = search_lib.make_search_fn(env, nets, c.search)
   obs = state.env_state.obs
   key = jax.random.PRNGKey(3)
-  mixed = train_step.search_actor(c, nets, search_fn, state)
-  plain = train_step.search_actor(
-    dataclasses.replace(c, mean_play_fraction=0.0), nets, search_fn, state
-  )
-  nobs = normalizer.normalize(state.obs_stats, obs)
-  a_mixed, x_mixed = jax.jit(mixed)(key, nobs, state.env_state)
-  a_plain, x_plain = jax.jit(plain)(key, nobs, state.env_state)
-  mean = nets.policy(state.params, nobs)[0]
+  plain_c = dataclasses.replace(c, mean_play_fraction=0.0)
+  # A rollout long enough to finish episodes records only the 12 search-played envs' episodes.
+  c_long = dataclasses.replace(c, unroll_length=c.episode_length + 1)
+
+  @jax.jit
+  def everything(state):  # one program: both actors, the policy's mean and the long rollout
+    mixed = train_step.search_actor(c, nets, search_fn, state)
+    plain = train_step.search_actor(plain_c, nets, search_fn, state)
+    nobs = normalizer.normalize(state.obs_stats, obs)
+    episodes = rollout_lib.rollout(
+      env,
+      train_step.search_actor(c_long, nets, search_fn, state),
+      lambda o: nets.value(state.params, o),
+      state.obs_stats,
+      state.env_state,
+      state.episodes,
+      key,
+      c_long.unroll_length,
+      ~train_step.mean_played(c_long, 16),
+    )[1]
+    return (
+      mixed(key, nobs, state.env_state),
+      plain(key, nobs, state.env_state),
+      nets.policy(state.params, nobs)[0],
+      episodes,
+    )
+
+  (a_mixed, x_mixed), (a_plain, x_plain), mean, episodes = everything(state)
   np.testing.assert_allclose(a_mixed[:4], mean[:4], rtol=1e-6)
   np.testing.assert_array_equal(a_mixed[4:], a_plain[4:])
   assert not np.allclose(a_plain[:4], mean[:4])
   for name in ("mu", "sigma", "root_value"):
     np.testing.assert_array_equal(x_mixed[name], x_plain[name], err_msg=name)
-  # A rollout long enough to finish episodes records only the 12 search-played envs' episodes.
-  c_long = dataclasses.replace(c, unroll_length=c.episode_length + 1)
-  _, episodes, _, _ = jax.jit(
-    lambda s: rollout_lib.rollout(
-      env,
-      train_step.search_actor(c_long, nets, search_fn, s),
-      lambda o: nets.value(s.params, o),
-      s.obs_stats,
-      s.env_state,
-      s.episodes,
-      key,
-      c_long.unroll_length,
-      ~train_step.mean_played(c_long, 16),
-    )
-  )(state)
   assert int(episodes.num_finished) == 12
 
 
@@ -394,8 +428,8 @@ def test_annealed_learning_rate_scales_each_step_and_is_off_by_default():
   constant one."""
   c = _point_config(total_steps=16 * 16 * 4)
   annealed = dataclasses.replace(c, anneal_learning_rate=True)
-  env = envs.load("point", c.episode_length)
-  state = jax.jit(train_step.make_train_step(c, env, ("ppo",))[0])(jax.random.PRNGKey(0))
+  env, init_fn, _ = _programs(c)
+  state = init_fn(jax.random.PRNGKey(0))
   state = state.replace(iteration=jnp.asarray(3, jnp.int32))  # the last of N = 4: factor 1/4
   assert train_step.step_scale(c, state.iteration) is None
   assert float(train_step.step_scale(annealed, state.iteration)) == 0.25
@@ -404,7 +438,7 @@ def test_annealed_learning_rate_scales_each_step_and_is_off_by_default():
   plain = dataclasses.replace(one, anneal_learning_rate=False)
   moved = {}
   for x in (one, plain):
-    new, _ = jax.jit(train_step.make_train_step(x, env, ("ppo",))[1])(state, jnp.asarray(False))
+    new, _ = _programs(x)[2](state, jnp.asarray(False))
     moved[x.anneal_learning_rate] = jax.tree.map(lambda a, b: a - b, new.params, state.params)
   for a, b in zip(jax.tree.leaves(moved[True]), jax.tree.leaves(moved[False]), strict=True):
     np.testing.assert_allclose(a, 0.25 * b, atol=1e-7)  # float32 params minus params
@@ -417,12 +451,11 @@ def test_tpo_num_epochs_sets_the_tpo_phase_passes_only():
 
   # T = 256, minibatch 64: 4 steps per epoch
   c = _tpo_config(total_steps=16 * 16 * 4, replay_iterations=0)
-  env = envs.load("point", c.episode_length)
-  state = jax.jit(train_step.make_train_step(c, env, ("ppo", "tpo"))[0])(jax.random.PRNGKey(0))
+  state = _programs(c, ("ppo", "tpo"))[1](jax.random.PRNGKey(0))
   counts, params = {}, {}
   for epochs in (0, c.num_epochs, 2 * c.num_epochs):
     x = dataclasses.replace(c, tpo_num_epochs=epochs)
-    step = jax.jit(train_step.make_train_step(x, env, ("ppo", "tpo"))[1])
+    step = _programs(x, ("ppo", "tpo"))[2]
     for phase in (False, True):
       new, _ = step(state, jnp.asarray(phase))
       counts[epochs, phase] = int(optax.tree_utils.tree_get(new.opt_state, "count"))
