@@ -449,8 +449,10 @@ def test_tpo_num_epochs_sets_the_tpo_phase_passes_only():
   0 is num_epochs, bit for bit; the PPO phase keeps num_epochs."""
   import optax
 
-  # T = 256, minibatch 64: 4 steps per epoch
-  c = _tpo_config(total_steps=16 * 16 * 4, replay_iterations=0)
+  # T = 256, minibatch 64: 4 steps per epoch. The paper-literal reading keeps no replay (M = 0):
+  # with tpo_num_epochs 0, the program of test_tpo_improves_on_the_ppo_checkpoint_it_starts_from.
+  assert PAPER_LITERAL["replay_iterations"] == 0
+  c = _tpo_config(total_steps=16 * 16 * 4, **PAPER_LITERAL)
   state = _programs(c, ("ppo", "tpo"))[1](jax.random.PRNGKey(0))
   counts, params = {}, {}
   for epochs in (0, c.num_epochs, 2 * c.num_epochs):
