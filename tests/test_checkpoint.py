@@ -180,20 +180,10 @@ def _final_params(run_dir):
   return raw["params"], meta
 
 
-def _main(capsys, *args):
-  """`python -m tpo_jax.train SMALL --run_dir DIR ARGS` in this process: (rc, out, err)."""
-  rc = train.main([*SMALL, *args])
-  out, err = capsys.readouterr()
-  return rc, out, err
-
-
-def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path, capsys):
+def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
   steps = ["--total_steps", str(8 * 8 * 60), "--checkpoint_every", "5", "--mode", "ppo"]
-  # The uninterrupted run and the refused restart run in this process (the same program as the
-  # children's: it also fills the compile cache they read); the killed run and its resume are
-  # children.
-  rc, _, err = _main(capsys, "--run_dir", str(tmp_path), *steps, "--name", "full")
-  assert rc == 0, err[-2000:]
+  full = _cli(tmp_path, *steps, "--name", "full")
+  assert full.returncode == 0, full.stderr[-2000:]
   first = tmp_path / "killed" / "checkpoints" / "5" / "commit_success.txt"
   rc, _, _ = interrupt_train(
     *SMALL,
@@ -209,8 +199,8 @@ def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path, capsys):
   last = checkpoint.latest_complete(str(tmp_path / "killed" / "checkpoints"))
   assert last is not None and last < 60, "the kill came too late to test anything"
   # Starting again without --resume is refused; with it, the run continues.
-  rc, _, err = _main(capsys, "--run_dir", str(tmp_path), *steps, "--name", "killed")
-  assert rc == 2 and "--resume --name killed" in err
+  again = _cli(tmp_path, *steps, "--name", "killed")
+  assert again.returncode == 2 and "--resume --name killed" in again.stderr
   resumed = _cli(tmp_path, *steps, "--name", "killed", "--resume")
   assert resumed.returncode == 0, resumed.stderr[-2000:]
   a, meta_a = _final_params(tmp_path / "full")
