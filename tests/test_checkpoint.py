@@ -1,5 +1,6 @@
 """Checkpoints: exact round trips, agent.load_policy, clear refusals, surviving SIGKILL."""
 
+import functools
 import json
 import os
 import signal
@@ -51,14 +52,15 @@ def _cli(tmp_path, *args, **kwargs):
   )
 
 
-def _state_and_config(**overrides):
-  c = config_lib.make(
-    "point", overrides={"num_envs": 8, "unroll_length": 8, "minibatch_size": 32, **overrides}
-  )
+@functools.cache
+def _state_and_config():
+  """(config, env, init_fn, state after one PPO iteration), built once for the module's tests
+  (each only reads them: jax arrays are immutable)."""
+  c = config_lib.make("point", overrides={"num_envs": 8, "unroll_length": 8, "minibatch_size": 32})
   env = envs.load("point", c.episode_length)
   init_fn, step_fn = train_step.make_train_step(c, env, ("ppo",))
-  state = jax.jit(init_fn)(jax.random.PRNGKey(0))
-  state, _ = jax.jit(step_fn)(state, jnp.asarray(False))
+  init_fn = jax.jit(init_fn)
+  state, _ = jax.jit(step_fn)(init_fn(jax.random.PRNGKey(0)), jnp.asarray(False))
   return c, env, init_fn, state
 
 
@@ -71,7 +73,7 @@ def test_round_trip_restores_the_full_state(tmp_path):
   ck = checkpoint.Checkpointer(str(tmp_path / "checkpoints"))
   ck.save(1, state, {**_meta(c, env), "config": c.to_dict()})
   ck.close()
-  fresh = jax.jit(init_fn)(jax.random.PRNGKey(7))
+  fresh = init_fn(jax.random.PRNGKey(7))
   restored, meta = checkpoint.restore(str(tmp_path), fresh, _meta(c, env))
   # The metadata comes back as saved, plus the step and format the Checkpointer adds.
   assert meta["step"] == 1 and meta["format_version"] == checkpoint.FORMAT_VERSION
