@@ -1,11 +1,13 @@
-"""Per-seed finals of the hopper screens beside this file (every branch of every spec's jsonl).
+"""Per-seed finals of the hopper screens beside this file: every branch of the named specs' jsonl
+(by default the key-39 screens, which share one PPO prefix; `lambda_key40` has its own).
 
-python experiments/ablations/hopper/summary.py
+python experiments/ablations/hopper/summary.py [SPEC ...]
 """
 
 import glob
 import json
 import os
+import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -14,10 +16,13 @@ def fmt(values, digits=0):
   return " / ".join(f"{v:.{digits}f}" for v in values)
 
 
-def main() -> None:
+KEY_39 = ("signal", "sigma", "candidates")
+
+
+def main(specs=KEY_39) -> None:
   rows = {}
   for path in sorted(glob.glob(os.path.join(HERE, "*.jsonl"))):
-    if os.path.basename(path).startswith("horizon"):
+    if os.path.basename(path).split(".")[0] not in specs:
       continue
     with open(path) as f:
       for line in f:
@@ -43,4 +48,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-  main()
+  main(tuple(sys.argv[1:]) or KEY_39)
