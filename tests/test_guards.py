@@ -24,8 +24,8 @@ PAPER_LITERAL = json.load(
 
 
 def _measure_fn(c, env, probe):
-  """(params, obs_stats) -> (mean policy std on the probe observations, deterministic return on
-  64 evaluation episodes), compiled once for the before and after measurements."""
+  """(params, obs_stats) -> (mean policy std on the probe observations [N, O], raw, and the
+  deterministic return on 64 evaluation episodes), compiled once for before and after."""
   from tpo_jax import normalizer, rollout
 
   nets = train_step.make_networks(c, env)
@@ -53,11 +53,11 @@ def tpo_from_saved_checkpoint(task="pendulum", iterations=TPO_GUARD_ITERATIONS, 
   c = config_lib.make(task, overrides={**fixture.OVERRIDES, **overrides})
   env = envs.for_config(c)
   init_fn, step_fn = train_step.make_train_step(c, env, ("tpo",))
-  target = jax.jit(init_fn)(jax.random.PRNGKey(1))
+  target = jax.eval_shape(init_fn, jax.random.PRNGKey(1))  # shapes only: the init is not compiled
   source = os.path.join(fixture.path(task), "checkpoints")
   state = train_cli.restore_state(c, target, source, train_cli._expected_meta(c, env))
-  probe = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(5), 256)).obs
-  measure = _measure_fn(c, env, probe)
+  # The std is measured on the checkpoint's own observations, the states its envs were in.
+  measure = _measure_fn(c, env, state.env_state.obs)
   before = measure(state)
   step_fn = jax.jit(step_fn)
   for _ in range(iterations):

@@ -543,10 +543,12 @@ def _make_evaluator(config: config_lib.Config, env):
   return evaluate
 
 
-def restore_state(config: config_lib.Config, state, source: str, expected: dict, meta=None):
-  """`state` (a fresh TrainState of `config`, the restore's target and layout) read from the
-  checkpoint `source`, whatever replay size M it was saved with; `meta` is what
-  `checkpoint.read_meta(source)` returned (read here when None)."""
+def restore_state(config: config_lib.Config, target, source: str, expected: dict, meta=None):
+  """The TrainState of `config` read from the checkpoint `source`, whatever replay size M it was
+  saved with. `target` gives the layout: a fresh state, or only its shapes (`jax.eval_shape` of
+  the init, leaves `jax.ShapeDtypeStruct` carrying the shardings to read onto), so a restore
+  need not compile and run the init. `meta` is what `checkpoint.read_meta(source)` returned
+  (read here when None)."""
   if meta is None:
     meta = checkpoint_lib.read_meta(source)[2]
   # The replay buffer holds M + 1 rollouts; a checkpoint saved with another M (every PPO one
@@ -559,8 +561,10 @@ def restore_state(config: config_lib.Config, state, source: str, expected: dict,
     return state.replace(replay=(jax.vmap(fn) if config.num_seeds > 1 else fn)(state.replay))
 
   # orbax reads each array straight onto the target's sharding, whatever the device count of the
-  # run that saved it.
-  target = state if saved == want else resized(state, saved)  # the fresh buffer is empty
+  # run that saved it. A buffer of another size keeps the layout: only its slot axis differs.
+  layout = lambda a, t: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=getattr(t, "sharding", None))
+  shapes = target if saved == want else jax.eval_shape(lambda s: resized(s, saved), target)
+  target = jax.tree.map(layout, shapes, target)
   # The parameters' moving average is read where the checkpoint holds one; a run that keeps one
   # but starts from a checkpoint without (every PPO one saved before the option) starts it at the
   # restored parameters.
@@ -568,7 +572,7 @@ def restore_state(config: config_lib.Config, state, source: str, expected: dict,
   target = target.replace(average=target.params if has_average else None)
   state, _ = checkpoint_lib.restore(source, target, expected, meta)
   if saved != want:
-    state = resized(state, want)
+    state = jax.jit(resized, static_argnums=1)(state, want)
   keep = config.policy_average > 0
   average = state.average if state.average is not None else state.params
   return state.replace(average=average if keep else None)
@@ -591,10 +595,13 @@ def _build(
   # the same program on 1 device or D.
   init_fn, step_fn, shardings = parallel.jit_train_step(init_fn, step_fn, keys, mesh)
   print(parallel.describe(mesh, config.num_envs))
-  state = init_fn(keys)
-  if source:
-    state = restore_state(config, state, source, expected, meta)
+  if source:  # read onto the init's shapes and shardings, without compiling the init
+    layout = lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s)
+    target = jax.tree.map(layout, jax.eval_shape(init_fn, keys), shardings)
+    state = restore_state(config, target, source, expected, meta)
     state = jax.device_put(state, shardings)  # places the zero-size leaves too
+  else:
+    state = init_fn(keys)
   return state, step_fn
 
 
