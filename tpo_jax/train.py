@@ -562,7 +562,9 @@ def restore_state(config: config_lib.Config, target, source: str, expected: dict
 
   # orbax reads each array straight onto the target's sharding, whatever the device count of the
   # run that saved it. A buffer of another size keeps the layout: only its slot axis differs.
-  layout = lambda a, t: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=getattr(t, "sharding", None))
+  def layout(shape, like):
+    return jax.ShapeDtypeStruct(shape.shape, shape.dtype, sharding=getattr(like, "sharding", None))
+
   shapes = target if saved == want else jax.eval_shape(lambda s: resized(s, saved), target)
   target = jax.tree.map(layout, shapes, target)
   # The parameters' moving average is read where the checkpoint holds one; a run that keeps one
