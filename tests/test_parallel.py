@@ -144,7 +144,7 @@ def _worker(out_dir: str) -> dict:
   assert jax.device_count() == NUM_DEVICES, jax.devices()
   env = envs.load("point", SMALL["episode_length"])
   key = jax.random.PRNGKey(0)
-  targets = {}  # num_devices -> (a fresh state, the layout): one init program per mesh
+  targets = {}  # num_devices -> (the state's shapes on that mesh, the layout)
 
   def restore_onto(path, num_devices):
     """The checkpoint at `path` restored onto a mesh of `num_devices`, and that mesh's layout."""
@@ -154,7 +154,11 @@ def _worker(out_dir: str) -> dict:
       init_fn, _, shardings = parallel.jit_train_step(
         init_fn, step_fn, key, parallel.make_mesh(num_devices)
       )
-      targets[num_devices] = (init_fn(key), shardings)
+      layout = lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s)
+      targets[num_devices] = (
+        jax.tree.map(layout, jax.eval_shape(init_fn, key), shardings),
+        shardings,
+      )
     target, shardings = targets[num_devices]
     state, _ = checkpoint.restore(path, target, train._expected_meta(c, env))
     return state, shardings
