@@ -1,8 +1,9 @@
 """Regression guards: a few TPO iterations from a saved PPO checkpoint (tests/data/<task>_ppo,
 tests/make_guard_checkpoint.py) must keep the policy's std and must not lower the deterministic
 policy's return. CPU-sized tasks of each kind: pendulum (gymnax), reacher and the cartpole swing-up
-(MJX). `make test` runs the pendulum and cartpole guards (the cartpole guard's setup took 242 s
-of a fresh clone's suite on 2 cores, 2026-12-20); `make test-all` the reacher's as well. The
+(MJX). `make test` runs the pendulum and cartpole guards (the cartpole guard's setup took 80 s
+of a fresh clone's suite on 2 cores, 2026-12-20, most of it compiling the TPO step and the
+evaluation); `make test-all` the reacher's as well. The
 pendulum figures below were re-measured with the jitted measurement (unchanged)."""
 
 import json
