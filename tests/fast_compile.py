@@ -1,8 +1,10 @@
 """Compile cheaply for one module (test_evaluate, test_sweep, test_reliability, test_envs).
 
-XLA CPU's compile of a train step or an MJX episode is mostly LLVM's optimisation passes; these
-tests run their programs for milliseconds, so `jax_disable_most_optimizations` (LLVM's cheap
-level: the same HLO program, compiled faster) saves far more than it costs. It is set for the
+XLA CPU's compile of a small train step is mostly LLVM's optimisation passes; these tests run
+their programs for milliseconds, so `jax_disable_most_optimizations` (LLVM's cheap level: the
+same HLO program, compiled faster) saves more than it costs. On large MJX programs it saves
+less: the cartpole guard's TPO step compiled about as slowly with it and ran 5x slower, so the
+guards do not use it (2026-12-20). It is set for the
 module that asks and put back after it, so other modules compile as they always do.
 """
 
