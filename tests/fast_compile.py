@@ -4,9 +4,8 @@ XLA CPU's compile of a small train step is mostly LLVM's optimisation passes; th
 their programs for milliseconds, so `jax_disable_most_optimizations` (LLVM's cheap level: the
 same HLO program, compiled faster) saves more than it costs. On large MJX programs it saves
 less: the cartpole guard's TPO step compiled about as slowly with it, and its evaluation ran 14x
-slower, so the
-guards do not use it (2026-12-20). It is set for the
-module that asks and put back after it, so other modules compile as they always do.
+slower, so the guards do not use it (2026-12-20). It is set for the module that asks and put
+back after it, so other modules compile as they always do.
 """
 
 import jax
