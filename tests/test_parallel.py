@@ -154,11 +154,7 @@ def _worker(out_dir: str) -> dict:
       init_fn, _, shardings = parallel.jit_train_step(
         init_fn, step_fn, key, parallel.make_mesh(num_devices)
       )
-      layout = lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s)
-      targets[num_devices] = (
-        jax.tree.map(layout, jax.eval_shape(init_fn, key), shardings),
-        shardings,
-      )
+      targets[num_devices] = (parallel.abstract_state(init_fn, key, shardings), shardings)
     target, shardings = targets[num_devices]
     state, _ = checkpoint.restore(path, target, train._expected_meta(c, env))
     return state, shardings

@@ -159,6 +159,13 @@ def jit_train_step(init_fn, step_fn, key: jax.Array, mesh: Mesh):
   return init_fn, step_fn, shardings
 
 
+def abstract_state(init_fn, key: jax.Array, shardings):
+  """The shapes of init_fn(key) with `shardings` (leaves jax.ShapeDtypeStruct): a target to
+  restore a checkpoint onto without compiling or running the init."""
+  layout = lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s)
+  return jax.tree.map(layout, jax.eval_shape(init_fn, key), shardings)
+
+
 def describe(mesh: Mesh, num_envs: int) -> str:
   """One line for the log: devices and envs per device."""
   devices = mesh.devices.ravel()

@@ -598,8 +598,7 @@ def _build(
   init_fn, step_fn, shardings = parallel.jit_train_step(init_fn, step_fn, keys, mesh)
   print(parallel.describe(mesh, config.num_envs))
   if source:  # read onto the init's shapes and shardings, without compiling the init
-    layout = lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s)
-    target = jax.tree.map(layout, jax.eval_shape(init_fn, keys), shardings)
+    target = parallel.abstract_state(init_fn, keys, shardings)
     state = restore_state(config, target, source, expected, meta)
     state = jax.device_put(state, shardings)  # places the zero-size leaves too
   else:
