@@ -1,8 +1,11 @@
 import os
 
-# Tests run on CPU, deterministic, with a persistent compile cache so a second run is quick.
+import fast_compile
+
+# Tests run on CPU, deterministic, with a persistent compile cache so a second run is quick, and
+# compile at XLA:CPU's cheap settings (tests/fast_compile.py), as do their child processes.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+fast_compile.configure()
 os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
 
 import jax  # noqa: E402

@@ -35,3 +35,25 @@ def test_past_the_budget_a_loud_warning_names_the_slow_test_and_the_run_still_pa
   assert "WARNING: over the test-time budget (not a failure)" in done.stdout
   assert "test_tiny.py::test_slow" in done.stdout
   assert "test_tiny.py::test_quick" not in done.stdout.split("WARNING")[1]
+
+
+def test_the_suite_compiles_at_the_cheap_settings_and_keeps_the_callers_flags():
+  """tests/fast_compile.py: this process compiles at LLVM's cheap level without MLIR fusion
+  emitters, its children inherit both, and `configure` adds to a caller's XLA_FLAGS once."""
+  import fast_compile
+  import jax
+
+  assert jax.config.read("jax_disable_most_optimizations")
+  assert os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] == "1"
+  assert fast_compile.FLAGS in os.environ["XLA_FLAGS"].split()
+  mine = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+  fast_compile.configure(mine)
+  fast_compile.configure(mine)
+  assert mine["XLA_FLAGS"].split() == [
+    "--xla_force_host_platform_device_count=4",
+    fast_compile.FLAGS,
+  ]
+  assert mine["JAX_DISABLE_MOST_OPTIMIZATIONS"] == "1"
+  off = {"JAX_DISABLE_MOST_OPTIMIZATIONS": "0"}
+  fast_compile.configure(off)
+  assert off["JAX_DISABLE_MOST_OPTIMIZATIONS"] == "0"  # a caller's choice stands

@@ -5,7 +5,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from fast_compile import fast_compile  # noqa: F401 (autouse: LLVM's cheap level here)
 
 from tpo_jax import envs
 

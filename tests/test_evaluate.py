@@ -16,7 +16,6 @@ import zlib
 import jax
 import numpy as np
 import pytest
-from fast_compile import fast_compile  # noqa: F401 (autouse: LLVM's cheap level here)
 
 from tpo_jax import agent, checkpoint, envs, evaluate, normalizer, render, rollout, search, train
 from tpo_jax import config as config_lib

@@ -1,10 +1,10 @@
 """Regression guards: a few TPO iterations from a saved PPO checkpoint (tests/data/<task>_ppo,
 tests/make_guard_checkpoint.py) must keep the policy's std and must not lower the deterministic
 policy's return. CPU-sized tasks of each kind: pendulum (gymnax), reacher and the cartpole swing-up
-(MJX). `make test` runs the pendulum and cartpole guards (the cartpole guard's setup took 80 s
-of a fresh clone's suite on 2 cores, 2026-12-20, most of it compiling the TPO step and the
-evaluation); `make test-all` the reacher's as well. The
-pendulum figures below were re-measured with the jitted measurement (unchanged)."""
+(MJX). `make test` runs the pendulum and cartpole guards (the cartpole guard's setup took 76 s
+of a fresh clone's suite on 2 cores, 2026-12-21, most of it compiling the TPO step at full
+optimisation); `make test-all` the reacher's as well. The pendulum figures below were re-measured
+with the jitted measurement and at the suite's cheap compile settings (unchanged)."""
 
 import json
 import os
@@ -12,6 +12,7 @@ import os
 import jax
 import jax.numpy as jnp
 import pytest
+from fast_compile import FULL
 
 from tpo_jax import config as config_lib
 from tpo_jax import envs, train_step
@@ -42,6 +43,7 @@ def _measure_fn(c, env, probe):
 
 
 TPO_GUARD_ITERATIONS = 8
+MJX_GUARDS = ("reacher", "cartpole_swingup")
 
 
 def tpo_from_saved_checkpoint(task="pendulum", iterations=TPO_GUARD_ITERATIONS, **overrides):
@@ -60,7 +62,8 @@ def tpo_from_saved_checkpoint(task="pendulum", iterations=TPO_GUARD_ITERATIONS, 
   # The std is measured on the checkpoint's own observations, the states its envs were in.
   measure = _measure_fn(c, env, state.env_state.obs)
   before = measure(state)
-  step_fn = jax.jit(step_fn)
+  # MJX's TPO iterations run long enough for full optimisation to pay (tests/fast_compile.py).
+  step_fn = jax.jit(step_fn, compiler_options=FULL if c.env in MJX_GUARDS else None)
   for _ in range(iterations):
     state, _ = step_fn(state, jnp.asarray(True))
   return before, measure(state)

@@ -8,8 +8,8 @@ XLA_FLAGS=--xla_force_host_platform_device_count=4 is set before jax starts; thi
 has jax running already, so they run in a subprocess: this file run as a script (one process,
 `_worker` then `_collectives_worker`, so the 4-device program compiles once), or
 `python -m tpo_jax.train` as two processes of one jax.distributed run. The subprocesses compile
-with LLVM's cheap optimisation level (`FAST_COMPILE_FLAGS`: the same HLO, compiled faster; these
-runs are a few milliseconds of compute). Every subprocess has a timeout, so a hang fails the test.
+at the suite's cheap settings, which they inherit (tests/fast_compile.py; these runs are a few
+milliseconds of compute). Every subprocess has a timeout, so a hang fails the test.
 """
 
 import json
@@ -30,8 +30,6 @@ from tpo_jax import config as config_lib
 from tpo_jax import envs, parallel, train_step
 
 NUM_DEVICES = 4
-# XLA CPU's backend (LLVM) at its cheap level in every subprocess: the same HLO, compiled faster.
-FAST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 # Both phases, episodes that end (and auto-reset) inside the run, P = 2 parallel simulations.
 # 4 iterations of 8 envs x 8 steps: 2 PPO, then 2 TPO.
 SMALL = dict(
@@ -118,9 +116,8 @@ def test_env_batch_leaves_are_split_and_the_rest_replicated(num_seeds):
 
 def _run_worker(args: list[str], num_devices: int = NUM_DEVICES, timeout: int = 600):
   """This file run as a script on `num_devices` forced CPU devices; returns the finished process."""
-  flags = os.environ.get("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
   env = child_env(
-    XLA_FLAGS=f"{flags} {FAST_COMPILE_FLAGS} --xla_force_host_platform_device_count={num_devices}",
+    XLA_FLAGS=f"{os.environ['XLA_FLAGS']} --xla_force_host_platform_device_count={num_devices}",
     JAX_DEFAULT_MATMUL_PRECISION="highest",
   )
   done = subprocess.run(
@@ -476,9 +473,8 @@ def _two_processes(run_dir, log_dir, flags, timeout) -> list[tuple[int, str, str
   """
   port, procs, logs = _free_port(), [], []
   for rank in (0, 1):
-    xla_flags = f"--xla_cpu_multi_thread_eigen=false {FAST_COMPILE_FLAGS}"
     env = child_env(
-      XLA_FLAGS=f"{xla_flags} --xla_force_host_platform_device_count=2",
+      XLA_FLAGS=f"{os.environ['XLA_FLAGS']} --xla_force_host_platform_device_count=2",
       JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
       JAX_NUM_PROCESSES="2",
       JAX_PROCESS_ID=str(rank),

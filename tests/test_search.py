@@ -4,10 +4,10 @@ XLA's CPU compiler takes seconds per search program, so the tests are built to c
 a handful of shared SearchConfigs, a hand-made policy and value whose coefficients are arguments
 (`theta`) so that one compiled search serves them all, roots made in NumPy, and "rbg" PRNG keys
 (threefry's CPU kernels alone cost ~1.5 s of compilation per program; the search does not care
-which key implementation it gets). The programs are compiled with LLVM's cheap optimisation level
-(`FAST_COMPILE`: ~40% less compile time per search, and these tiny batches run in milliseconds
-either way); the checks of the host's own arithmetic are jitted too (eager dispatch compiles a
-kernel per op). Every search runs under `jax.debug_nans`.
+which key implementation it gets). The programs compile at the suite's cheap settings
+(tests/fast_compile.py; these tiny batches run in milliseconds either way); the checks of the
+host's own arithmetic are jitted too (eager dispatch compiles a kernel per op). Every search
+runs under `jax.debug_nans`.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from fast_compile import FULL
 
 from tests import reference_mcts
 from tpo_jax import config as config_lib
@@ -58,14 +59,6 @@ def key(seed):
   return jax.random.key(seed, impl="rbg")
 
 
-# XLA CPU's backend (LLVM) at its cheap level: the same HLO program, compiled faster.
-FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
-
-
-def fast_jit(fn, **kwargs):
-  return jax.jit(fn, compiler_options=FAST_COMPILE, **kwargs)
-
-
 @functools.cache
 def _compiled(config: SearchConfig):
   def fn(theta, roots, key):
@@ -73,7 +66,7 @@ def _compiled(config: SearchConfig):
     return search_lib.search(policy, value, ENV.step, roots, key, config)
 
   # S = 512 runs long enough for LLVM's optimisations to pay for themselves.
-  return fast_jit(fn) if config.num_simulations < 256 else jax.jit(fn)
+  return jax.jit(fn, compiler_options=FULL if config.num_simulations >= 256 else None)
 
 
 @pytest.fixture(autouse=True)
@@ -88,7 +81,7 @@ def run(config, roots, seed=0, theta=THETA):
 
 
 # tree.regularized_policy jitted (c_puct traced: one program for every c_puct).
-regularized_policy = fast_jit(tree_lib.regularized_policy)
+regularized_policy = jax.jit(tree_lib.regularized_policy)
 
 
 BATCH = 16  # one batch size everywhere: a new shape would be a new compilation
@@ -243,7 +236,7 @@ def test_search_beats_policy_mean_and_concentrates():
   assert np.mean(out.action_index == best_child) > 0.9
 
 
-@fast_jit
+@jax.jit
 def _regularized_policy_objective():
   """(q, pi at 2 visits per child, pi at 1000, pi's objective, the best of 1024 other points',
   alpha) of test_regularized_policy_solves_its_objective, as one program."""
@@ -350,7 +343,7 @@ def _keep_where(mask, new, old):
   return jnp.where(mask.reshape(mask.shape + (1,) * (new.ndim - mask.ndim)), new, old)
 
 
-@fast_jit
+@jax.jit
 def _lookahead_by_hand(children, gamma):
   """r_1 + gamma r_2 + gamma^2 v(s_2) along the policy's mean from each of `children` (the env
   stepped twice, a rollout that ends stopping there); returns (expected value, the discount
@@ -484,7 +477,7 @@ def test_make_search_fn_traces_once():
   # On the host: eager updates of the statistics would each compile a kernel.
   stats = jax.tree.map(np.asarray, normalizer.init(ENV.observation_size))
   config = SearchConfig(num_simulations=8, num_actions=4, dirichlet_weight=0.0)
-  traced = fast_jit(chex.assert_max_traces(search_lib.make_search_fn(ENV, net, config), n=1))
+  traced = jax.jit(chex.assert_max_traces(search_lib.make_search_fn(ENV, net, config), n=1))
   for seed in range(3):
     roots = make_roots(seed)
     stats = normalizer.RunningStats(stats.count + 1.0, stats.mean + 0.1, stats.m2 + 0.5)
@@ -554,7 +547,7 @@ def test_decision_temperature():
   config = SearchConfig(num_simulations=16, num_actions=8)  # threshold, tau = 5
   tree = jax.tree.map(lambda x: jnp.asarray(x[:1]), out.tree)
   keys = jax.random.split(key(1), 4000)
-  decide = fast_jit(jax.vmap(lambda t, k: search_lib._decide(tree, t, k, config)[0], (None, 0)))
+  decide = jax.jit(jax.vmap(lambda t, k: search_lib._decide(tree, t, k, config)[0], (None, 0)))
   visits = out.visits[0]
   # While time < tau the child is sampled with probability N_k / N.
   early = np.bincount(np.asarray(decide(jnp.array([4]), keys))[:, 0], minlength=8)
@@ -673,7 +666,7 @@ def test_lookahead_handles_zero_size_state_leaves():
   policy = lambda obs: (0.3 * jnp.ones(obs.shape[:-1] + (a,)), jnp.ones(obs.shape[:-1] + (a,)))
   value = lambda obs: jnp.sum(obs, axis=-1)
 
-  @fast_jit
+  @jax.jit
   def both(key):  # one program (eagerly, each op would compile its own)
     roots = jax.vmap(env.reset)(jax.random.split(key, 6))
     states = jax.tree.map(lambda x: x.reshape((2, 3) + x.shape[1:]), roots)  # [B=2, M=3]

@@ -9,7 +9,6 @@ import shutil
 import numpy as np
 import pytest
 import scipy.stats
-from fast_compile import fast_compile  # noqa: F401 (autouse: LLVM's cheap level here)
 
 from tpo_jax import config as config_lib
 from tpo_jax import report, stats, sweep
