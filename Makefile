@@ -47,7 +47,7 @@ help:
 	@echo 'make index      experiments/results/INDEX.md from the results folders'
 	@echo 'make tensorboard [RUN=runs/<name>] [PORT=6006]'
 	@echo 'make gpu-check  EXTRAS=dev,cuda: jax'"'"'s backend and devices; fails when it sees no GPU'
-	@echo 'make test       ruff, then the CPU test suite (about 8-10 min on 2 cores); make test-all: +slow'
+	@echo 'make test       ruff, then the CPU test suite (about 7 min on 2 cores); make test-all: +slow'
 	@echo 'make lint | format | clean | bench-ppo | bench-search | bench-scale (BENCHMARKS.md)'
 	@echo 'EXTRAS=dev (default; CPU jax) or dev,cuda (jax[cuda12]); the venv is .venv'
 
