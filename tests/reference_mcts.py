@@ -74,11 +74,23 @@ def q_values(node: Node, lazy: bool):
   return q
 
 
-def puct(node: Node, c_puct: float, lazy: bool):
+def transformed(node: Node, q, kind: str, lazy: bool):
+  """The Q transforms the reference covers: none (raw, the paper) and siblings (per node, over
+  its own mean value and its living stepped children's Q)."""
+  if kind == "none":
+    return q
+  assert kind == "siblings", kind
+  living = (node.stepped if lazy else np.ones(len(q), bool)) & (node.discounts > 0)
+  bounds = [*q[living], node.value_sum / node.visits]
+  lo, hi = min(bounds), max(bounds)
+  return (q - lo) / max(hi - lo, 1e-8)
+
+
+def puct(node: Node, c_puct: float, lazy: bool, q_transform: str = "none"):
   """Eq. (1) with N(s) = sum_k N(s, a_k); np.argmax breaks ties by the lowest index."""
   total = node.edge_visits.sum()
   u = c_puct * node.priors * math.sqrt(total) / (1.0 + node.edge_visits)
-  return q_values(node, lazy) + u
+  return transformed(node, q_values(node, lazy), q_transform, lazy) + u
 
 
 def run(env, policy, value, root_state, actions_by_slot, noise, config):
@@ -114,7 +126,7 @@ def run(env, policy, value, root_state, actions_by_slot, noise, config):
     # Select.
     node, path = root, []
     while True:
-      k = int(np.argmax(puct(node, config.c_puct, lazy)))
+      k = int(np.argmax(puct(node, config.c_puct, lazy, config.q_transform)))
       path.append((node, k))
       if node.children[k] is None:
         break
@@ -140,7 +152,7 @@ def run(env, policy, value, root_state, actions_by_slot, noise, config):
 
   visits = root.edge_visits
   q = q_values(root, lazy)
-  scores = puct(root, config.c_puct, lazy)
+  scores = puct(root, config.c_puct, lazy, config.q_transform)
   index = int(np.argmax(np.where(visits == visits.max(), scores, -np.inf)))
   weights = visits / visits.sum()
   mean = weights @ root.actions

@@ -137,8 +137,9 @@ def check_invariants(tree: Tree, num_simulations: int) -> None:
 
 def paper_literal(**settings) -> SearchConfig:
   """The paper's literal reading (raw Q in PUCT, sigma_TS of the visits), what the NumPy
-  reference implements; every other test here runs SearchConfig's defaults, the ones that train."""
-  return SearchConfig(**search_config.PAPER_LITERAL, **settings)
+  reference implements (and its per-node `siblings` Q transform); every other test here runs
+  SearchConfig's defaults, the ones that train."""
+  return SearchConfig(**{**search_config.PAPER_LITERAL, **settings})
 
 
 REFERENCE_CONFIGS = {
@@ -152,6 +153,10 @@ REFERENCE_CONFIGS = {
     c_puct=1.0,
     dirichlet_weight=0.0,
     temperature=0,
+  ),
+  # Per-node Q normalisation over living siblings (tree.q_siblings), the point env's walls fell.
+  "all-edges-siblings": paper_literal(
+    num_simulations=16, num_actions=8, q_transform="siblings", c_puct=1.0, temperature=0
   ),
   "lazy-density": paper_literal(
     num_simulations=24,
@@ -625,6 +630,56 @@ def test_env_step_account_matches_the_search(expand, storage, lookahead, steps, 
   round_states = counter["states"] - 3 * 4 * root_calls
   assert root_calls + rounds * round_calls == calls == config.env_calls
   assert 3 * 4 * root_calls + rounds * round_states == steps == config.env_steps(3)
+
+
+def _hand_tree():
+  """One tree (no B axis), K = 4, gamma = 1. The root: three living children with Q = 1 + v =
+  2.4, 2.5, 2.6 and one fallen child (terminated, Q = r = 0.1), visits [1, 1, 1, 0], its own mean
+  value 2.5; priors [0.1, 0.7, 0.1, 0.1]. Node 1 elsewhere in the tree: children Q -3, 5, 0, 0."""
+  tree = jax.tree.map(lambda x: x[0], tree_lib.empty(1, 2, 4, 1, None))
+  f = lambda *x: jnp.asarray(x, jnp.float32)
+  return tree.replace(
+    node_visits=jnp.asarray([4, 1], jnp.int32),
+    node_value_sums=f(10.0, 1.0),
+    parents=jnp.asarray([Tree.NO_PARENT, 0], jnp.int32),
+    children_visits=jnp.asarray([[1, 1, 1, 0], [0, 0, 0, 0]], jnp.int32),
+    children_value_sums=f([1.4, 1.5, 1.6, 0.0], [0, 0, 0, 0]),
+    children_values=f([1.4, 1.5, 1.6, 0.0], [0, 0, 0, 0]),
+    children_rewards=f([1.0, 1.0, 1.0, 0.1], [-3, 5, 0, 0]),
+    children_discounts=f([1, 1, 1, 0], [1, 1, 1, 1]),
+    children_done=jnp.asarray([[False, False, False, True], [False] * 4]),
+    children_priors=f([0.1, 0.7, 0.1, 0.1], [0.25] * 4),
+  )
+
+
+def test_siblings_q_spans_a_nodes_living_children_where_minmax_squeezes_them():
+  """q_transform="siblings" by hand: per node over its living children's Q and its own value.
+  Whole-tree min-max (lo -3, hi 5) puts the root's living children at 0.675, 0.6875, 0.7, so at
+  c_puct 0.5 the prior's favourite (child 1) wins; per node (lo 2.4, hi 2.6) they are 0, 0.5, 1,
+  the fallen child -11.5, and the best child (2) wins."""
+  tree, root = _hand_tree(), jnp.int32(0)
+  q = tree_lib.qvalues(tree, root)
+  np.testing.assert_allclose(q, [2.4, 2.5, 2.6, 0.1], rtol=1e-6)
+  minmax = tree_lib.q_minmax(tree, tree_lib.EAGER)(root, q)
+  np.testing.assert_allclose(minmax, [0.675, 0.6875, 0.7, 0.3875], rtol=1e-5)
+  siblings = tree_lib.q_siblings(tree, tree_lib.EAGER)
+  np.testing.assert_allclose(siblings(root, q), [0.0, 0.5, 1.0, -11.5], rtol=1e-5, atol=1e-5)
+  # Node 1's own range, its value 1 inside it: (q + 3) / 8.
+  q1 = tree_lib.qvalues(tree, jnp.int32(1))
+  np.testing.assert_allclose(siblings(jnp.int32(1), q1), [0, 1, 0.375, 0.375], atol=1e-6)
+  pick = lambda transform: int(
+    jnp.argmax(tree_lib.puct_scores(tree, root, 0.5, tree_lib.EAGER, transform))
+  )
+  assert pick(tree_lib.q_minmax(tree, tree_lib.EAGER)) == 1
+  assert pick(siblings) == 2
+  # A node whose children all fell and that has no value yet: its own Q range.
+  fallen = tree.replace(
+    node_visits=tree.node_visits.at[1].set(0),
+    children_discounts=tree.children_discounts.at[1].set(0),
+  )
+  np.testing.assert_allclose(
+    tree_lib.q_siblings(fallen, tree_lib.EAGER)(jnp.int32(1), q1), [0, 1, 0.375, 0.375], atol=1e-6
+  )
 
 
 def test_every_named_variant_is_a_function():

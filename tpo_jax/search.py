@@ -451,7 +451,8 @@ def search(
   clip = 1.0 if config.clip_targets else None
   mean_weights = None
   if config.mean_target == "regularized":  # in the units PUCT compared (the Q transform's)
-    q_puct = jax.vmap(lambda t, q: v.q_transform(t, v.edges)(q))(tree, q)
+    at_root = lambda t, q: v.q_transform(t, v.edges)(jnp.int32(Tree.ROOT_INDEX), q)
+    q_puct = jax.vmap(at_root)(tree, q)
     priors = tree.children_priors[:, Tree.ROOT_INDEX]
     mean_weights = tree_lib.regularized_policy(q_puct, priors, visits, config.c_puct)
   mean, std = tree_lib.root_statistics(tree, config.sigma_target, clip, mean_weights)

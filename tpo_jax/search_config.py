@@ -17,7 +17,7 @@ PRIORS = ("density", "uniform")  # search.PRIOR_FNS implements each
 EXPANDS = ("all", "lazy")
 STORAGES = ("edges", "nodes")
 TEMPERATURE_MODES = ("threshold", "softmax", "greedy")
-Q_TRANSFORMS = ("none", "minmax")  # tree.Q_TRANSFORM_FNS implements each
+Q_TRANSFORMS = ("none", "minmax", "siblings")  # tree.Q_TRANSFORM_FNS implements each
 SIGMA_TARGETS = ("visits", "smoothed", "unbiased", "policy", "bounded")  # tree.root_statistics
 MEAN_TARGETS = ("visits", "regularized", "policy")  # Eq. (3), tree.regularized_policy, or mu itself
 TARGET_BASELINES = ("none", "uniform", "priors")  # tree.baselined_mean
@@ -77,7 +77,8 @@ class SearchConfig:
   )
   q_transform: str = setting(
     "minmax",
-    "Q in PUCT: minmax (the tree's [0, 1], MuZero) or none (raw, the paper)",
+    "Q in PUCT: minmax (the tree's [0, 1], MuZero), siblings (per node, over its living"
+    " children and its value, mctx) or none (raw, the paper)",
     one_of(Q_TRANSFORMS),
   )
   sigma_target: str = setting(

@@ -186,26 +186,60 @@ def q_bounds(tree: Tree, known: Callable[[Tree], jax.Array]) -> tuple[jax.Array,
   return jnp.where(empty, 0.0, lo), jnp.where(empty, 0.0, hi)
 
 
-# Q transforms (config.q_transform): (tree, edges) -> the map PUCT applies to a node's Q [K]
-# before adding U. Taken once per descent (per tree), so whole-tree statistics cost one pass; a
-# new transform is one more function here and its name in search_config.Q_TRANSFORMS.
-QTransform = Callable[[Tree, Edges], Callable[[jax.Array], jax.Array]]
+# Q transforms (config.q_transform): (tree, edges) -> the map (node, Q [K]) -> [K] that PUCT
+# applies to a node's Q before adding U. Bound once per descent (per tree), so whole-tree
+# statistics cost one pass; a new transform is one more function here and its name in
+# search_config.Q_TRANSFORMS.
+QTransform = Callable[[Tree, Edges], Callable[[jax.Array, jax.Array], jax.Array]]
 
 
-def q_identity(tree: Tree, edges: Edges) -> Callable[[jax.Array], jax.Array]:
+def _rescale(q: jax.Array, lo: jax.Array, hi: jax.Array) -> jax.Array:
+  return (q - lo) / jnp.maximum(hi - lo, 1e-8)
+
+
+def q_identity(tree: Tree, edges: Edges) -> Callable[[jax.Array, jax.Array], jax.Array]:
   """Raw Q, as in the paper."""
   del tree, edges
-  return lambda q: q
+  return lambda node, q: q
 
 
-def q_minmax(tree: Tree, edges: Edges) -> Callable[[jax.Array], jax.Array]:
+def q_minmax(tree: Tree, edges: Edges) -> Callable[[jax.Array, jax.Array], jax.Array]:
   """(q - lo) / (hi - lo) with the tree's `q_bounds` (in [0, 1] for known edges; MuZero), so
   that c_puct means the same whatever the reward scale."""
   lo, hi = q_bounds(tree, edges.known)
-  return lambda q: (q - lo) / jnp.maximum(hi - lo, 1e-8)
+  return lambda node, q: _rescale(q, lo, hi)
 
 
-Q_TRANSFORM_FNS: dict[str, QTransform] = {"none": q_identity, "minmax": q_minmax}
+def q_siblings(tree: Tree, edges: Edges) -> Callable[[jax.Array, jax.Array], jax.Array]:
+  """(q - lo) / (hi - lo) per node, lo and hi the least and greatest of the node's own mean value
+  W(s) / N(s) and the Q of its living known children (not terminated: gamma_k > 0). As mctx's
+  `qtransform_by_parent_and_siblings`, with fallen children left out of the bounds.
+
+  Under `q_minmax` one fallen child (Q = r, next to living siblings' r + gamma v) and every other
+  node's Q set the scale, so the differences between a node's living children shrink against U;
+  here they span the node's own range, and a fallen child falls below 0, still ranked last.
+  """
+  known = edges.known(tree)
+
+  def transform(node, q):
+    living = known[node] & (tree.children_discounts[node] > 0)
+    value = tree.node_value_sums[node] / jnp.maximum(tree.node_visits[node], 1)
+    has_value = tree.node_visits[node] > 0
+    lo = jnp.minimum(jnp.min(jnp.where(living, q, jnp.inf)), jnp.where(has_value, value, jnp.inf))
+    hi = jnp.maximum(jnp.max(jnp.where(living, q, -jnp.inf)), jnp.where(has_value, value, -jnp.inf))
+    empty = ~(jnp.any(living) | has_value)  # nothing to scale by: the node's own Q range
+    lo = jnp.where(empty, jnp.min(q), lo)
+    hi = jnp.where(empty, jnp.max(q), hi)
+    return _rescale(q, lo, hi)
+
+  return transform
+
+
+Q_TRANSFORM_FNS: dict[str, QTransform] = {
+  "none": q_identity,
+  "minmax": q_minmax,
+  "siblings": q_siblings,
+}
 
 
 def puct_scores(
@@ -213,7 +247,7 @@ def puct_scores(
   node: jax.Array,
   c_puct: float,
   edges: Edges = EAGER,
-  transform: Callable[[jax.Array], jax.Array] = lambda q: q,
+  transform: Callable[[jax.Array, jax.Array], jax.Array] = lambda node, q: q,
   pending=None,
   virtual_loss: float = 0.0,
 ) -> jax.Array:
@@ -225,8 +259,8 @@ def puct_scores(
   so at a node's first selection U = 0 and the pick is argmax of the one-step lookahead Q.
   Ties go to the lowest index; the K children are i.i.d. samples, so that is an unbiased choice.
 
-  `transform` (a Q transform's map, bound to this tree; the identity is raw Q, as in the paper)
-  rescales Q before U is added.
+  `transform` (a Q transform's map (node, Q) -> Q, bound to this tree; the identity is raw Q, as
+  in the paper) rescales Q before U is added.
 
   `pending` [N, K] (parallel simulations only; None is exactly Eq. 1) counts the simulations of
   the current round already routed through each edge. Each counts as `virtual_loss` extra visits
@@ -235,7 +269,7 @@ def puct_scores(
 
   Returns: [K] float32.
   """
-  q = transform(edges.qvalues(tree, node))
+  q = transform(node, edges.qvalues(tree, node))
   visits = tree.children_visits[node].astype(jnp.float32)
   if pending is None:
     return q + c_puct * tree.children_priors[node] * jnp.sqrt(jnp.sum(visits)) / (1.0 + visits)
