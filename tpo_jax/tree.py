@@ -219,11 +219,11 @@ def q_siblings(tree: Tree, edges: Edges) -> Callable[[jax.Array, jax.Array], jax
   node's Q set the scale, so the differences between a node's living children shrink against U;
   here they span the node's own range, and a fallen child falls below 0, still ranked last.
   """
-  known = edges.known(tree)
+  known, values = edges.known(tree), tree.node_values()
 
   def transform(node, q):
     living = known[node] & (tree.children_discounts[node] > 0)
-    value = tree.node_value_sums[node] / jnp.maximum(tree.node_visits[node], 1)
+    value = values[node]
     has_value = tree.node_visits[node] > 0
     lo = jnp.minimum(jnp.min(jnp.where(living, q, jnp.inf)), jnp.where(has_value, value, jnp.inf))
     hi = jnp.maximum(jnp.max(jnp.where(living, q, -jnp.inf)), jnp.where(has_value, value, -jnp.inf))
