@@ -391,6 +391,44 @@ def test_lookahead_values_follow_the_policy_mean_then_the_critic():
   )
 
 
+def test_lookahead_at_root_rolls_out_the_roots_children_alone():
+  """lookahead_at="root": the root's K children get the two-step values recomputed by hand, and
+  every deeper node's children keep the critic's v(s'), as with lookahead=0."""
+  config = dataclasses.replace(
+    REFERENCE_CONFIGS["all-edges-density-noise"], lookahead=2, lookahead_at="root"
+  )
+  roots = make_roots(3, time=np.arange(BATCH) % 3 + ENV.episode_length - 3)
+  t = jax.device_get(run(config, roots).tree)
+  children = jax.tree.map(lambda x: x[:, 0], t.states)
+  expected = jax.device_get(_lookahead_by_hand(children, config.discount))[0]
+  np.testing.assert_allclose(t.children_values[:, 0], expected, rtol=1e-5, atol=1e-6)
+  created = t.node_visits[:, 1:] > 0  # [B, N - 1] nodes below the root
+  assert created.any()
+  critic = np.asarray(value_fn(THETA, t.states.obs[:, 1:]))  # [B, N - 1, K]
+  deep = t.children_values[:, 1:]
+  critic = np.where(t.children_discounts[:, 1:] == 0, 0.0, critic)  # terminated: no bootstrap
+  np.testing.assert_allclose(deep[created], critic[created], rtol=1e-5, atol=1e-6)
+
+
+def test_long_lookahead_loops_to_the_same_values(monkeypatch):
+  """A horizon past UNROLLED_LOOKAHEAD runs as a fori_loop: the same values as unrolled."""
+  env = envs.load("point")
+  a = env.action_size
+  policy = lambda obs: (0.3 * jnp.ones(obs.shape[:-1] + (a,)), jnp.ones(obs.shape[:-1] + (a,)))
+  value = lambda obs: jnp.sum(obs, axis=-1)
+
+  def values(key):
+    roots = jax.vmap(env.reset)(jax.random.split(key, 6))
+    states = jax.tree.map(lambda x: x.reshape((2, 3) + x.shape[1:]), roots)
+    finite = jnp.ones((2, 3), bool)
+    return search_lib.lookahead_value(policy, env.step, value, 0.9, 5, states, finite)
+
+  unrolled = jax.device_get(jax.jit(values)(jax.random.PRNGKey(0)))
+  monkeypatch.setattr(search_lib, "UNROLLED_LOOKAHEAD", 0)
+  looped = jax.device_get(jax.jit(values)(jax.random.PRNGKey(0)))
+  np.testing.assert_allclose(looped, unrolled, rtol=1e-6)
+
+
 def test_mean_child_is_the_policy_mean_at_every_node():
   config = dataclasses.replace(REFERENCE_CONFIGS["all-edges-density-noise"], mean_child=True)
   roots = make_roots(5)
@@ -574,6 +612,8 @@ def test_decision_temperature():
     {"temperature_mode": "softmax", "temperature": 0.0},
     {"dirichlet_weight": 1.5},
     {"c_puct": -1.0},
+    {"lookahead_at": "leaves"},
+    {"lookahead_at": "root", "expand": "lazy"},
   ],
 )
 def test_config_validation(kwargs):
@@ -582,17 +622,20 @@ def test_config_validation(kwargs):
 
 
 @pytest.mark.parametrize(
-  "expand, storage, lookahead, steps, calls",
+  "expand, storage, lookahead, at, steps, calls",
   [
-    ("all", "edges", 0, 3 * 4 * 9, 1 + 8),
-    ("all", "nodes", 0, 3 * 4 * 9 + 3 * 8, 1 + 2 * 8),
-    ("lazy", "nodes", 0, 3 * 8, 8),
-    ("lazy", "edges", 0, 3 * 8, 8),
-    ("all", "edges", 2, 3 * 4 * 9 * 3, 3 + 3 * 8),
-    ("lazy", "edges", 2, 3 * 8 * 3, 3 * 8),
+    ("all", "edges", 0, "all", 3 * 4 * 9, 1 + 8),
+    ("all", "nodes", 0, "all", 3 * 4 * 9 + 3 * 8, 1 + 2 * 8),
+    ("lazy", "nodes", 0, "all", 3 * 8, 8),
+    ("lazy", "edges", 0, "all", 3 * 8, 8),
+    ("all", "edges", 2, "all", 3 * 4 * 9 * 3, 3 + 3 * 8),
+    ("lazy", "edges", 2, "all", 3 * 8 * 3, 3 * 8),
+    ("all", "edges", 2, "root", 3 * 4 * (9 + 2), 3 + 8),
   ],
 )
-def test_env_step_account_matches_the_search(expand, storage, lookahead, steps, calls, monkeypatch):
+def test_env_step_account_matches_the_search(
+  expand, storage, lookahead, at, steps, calls, monkeypatch
+):
   """SearchConfig.env_steps/env_calls (sweep's estimate, bench_search) count what search() steps."""
   config = SearchConfig(
     num_simulations=8,
@@ -600,6 +643,7 @@ def test_env_step_account_matches_the_search(expand, storage, lookahead, steps, 
     expand=expand,
     state_storage=storage,
     lookahead=lookahead,
+    lookahead_at=at,
   )
   env = envs.load("point")
   counter = {"states": 0, "calls": 0}

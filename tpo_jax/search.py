@@ -12,7 +12,8 @@ unconditionally: B x P x K states with expand="all", B x P with expand="lazy" (s
 (terminal, truncated, dropped) are stepped too and their results are masked, since under vmap a
 `cond` would run both branches anyway. The root's expansion is one more B x K call. With
 `lookahead=n` every call that steps new children is followed by n calls on the same states (n
-steps of the policy's mean before the critic bootstraps them). Selection and backup are vmapped
+steps of the policy's mean before the critic bootstraps them); `lookahead_at="root"` does so for
+the root's children only. Selection and backup are vmapped
 per tree (`tree.py`); the env and the networks see the whole batch. See docs/search.md for every
 choice the paper leaves open.
 
@@ -159,6 +160,9 @@ def critic_value(value_fn: ValueFn, states: EnvState, finite: jax.Array) -> jax.
   return value_fn(jnp.where(finite[..., None], states.obs, 0.0))
 
 
+UNROLLED_LOOKAHEAD = 8  # lookahead horizons up to this are unrolled, longer ones loop
+
+
 def lookahead_value(
   policy_fn: PolicyFn,
   fns_step: StepFn,
@@ -183,7 +187,9 @@ def lookahead_value(
   boot = jnp.ones_like(alive)
   total = jnp.zeros(alive.shape)
   weight = jnp.ones(alive.shape)
-  for _ in range(steps):  # unrolled: n is small, and each step is one counted env call
+
+  def one_step(_, carry):  # one counted env call per step
+    state, alive, boot, total, weight = carry
     new = _step(fns_step, state, policy_fn(state.obs)[0])
     ok = jnp.isfinite(new.reward) & jnp.all(jnp.isfinite(new.obs), axis=-1)
     total = total + jnp.where(alive, weight * jnp.where(ok, new.reward, 0.0), 0.0)
@@ -191,7 +197,15 @@ def lookahead_value(
     stopped = alive & ((new.done > 0) | ~ok)
     boot = jnp.where(stopped, ok & (new.terminated == 0), boot)
     state = _where(alive & ok, new, state)  # [B, M, ...]
-    alive = alive & ~stopped
+    return state, alive & ~stopped, boot, total, weight
+
+  carry = (state, alive, boot, total, weight)
+  if steps <= UNROLLED_LOOKAHEAD:  # a few steps: unrolled, as XLA fuses them best
+    for i in range(steps):
+      carry = one_step(i, carry)
+  else:  # a long horizon (hopper's ~100 steps) compiles one step, not n
+    carry = jax.lax.fori_loop(0, steps, one_step, carry)
+  state, _, boot, total, weight = carry
   value = total + jnp.where(boot, weight * value_fn(state.obs), 0.0)
   return value.reshape(lead)
 
@@ -433,15 +447,19 @@ def search(
   if config.mean_child:  # a_0 = mean + std * 0: the policy's own choice is always a candidate
     gaussian = gaussian.at[:, :, 0, :].set(0.0)
   v = variant(config)
+  critic = functools.partial(critic_value, value_fn)
   if config.lookahead:
-    leaf_value = functools.partial(
+    rolled = functools.partial(
       lookahead_value, policy_fn, step_fn, value_fn, config.discount, config.lookahead
     )
   else:
-    leaf_value = functools.partial(critic_value, value_fn)
+    rolled = critic
   sample = functools.partial(_sample, policy_fn, v.priors)
-  fns = Fns(sample, value_fn, step_fn, config.discount, leaf_value)
-  tree, noise = _init_tree(fns, root, gaussian, key_noise, config, v)
+  # lookahead_at="root": the root's K children alone are valued by the rollout, deeper ones by
+  # the critic (the decision's children are the ones Eq. 3 averages).
+  deep = critic if config.lookahead_at == "root" else rolled
+  fns = Fns(sample, value_fn, step_fn, config.discount, deep)
+  tree, noise = _init_tree(fns._replace(leaf_value=rolled), root, gaussian, key_noise, config, v)
   simulate = functools.partial(_simulate, fns, gaussian, config, v)
   tree = jax.lax.fori_loop(0, config.num_rounds, simulate, tree)
 

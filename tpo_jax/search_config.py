@@ -21,6 +21,7 @@ Q_TRANSFORMS = ("none", "minmax", "siblings")  # tree.Q_TRANSFORM_FNS implements
 SIGMA_TARGETS = ("visits", "smoothed", "unbiased", "policy", "bounded")  # tree.root_statistics
 MEAN_TARGETS = ("visits", "regularized", "policy")  # Eq. (3), tree.regularized_policy, or mu itself
 TARGET_BASELINES = ("none", "uniform", "priors")  # tree.baselined_mean
+LOOKAHEAD_AT = ("all", "root")  # which stepped children `lookahead` rolls out
 
 
 # The paper's literal reading (raw Q in PUCT, sigma_TS from the visits), for
@@ -129,6 +130,12 @@ class SearchConfig:
     " it (0: v(s'), the paper); one more env call per step",
     at_least(0),
   )
+  lookahead_at: str = setting(
+    "all",
+    "which children `lookahead` rolls out: all (every stepped child) or root (the root's K"
+    " alone, deeper children valued by the critic; expand=all)",
+    one_of(LOOKAHEAD_AT),
+  )
   clip_targets: bool = setting(False, "mu_TS of the played actions, clipped to [-1, 1]")
   clip_mean: bool = setting(False, "mu_TS itself clipped to [-1, 1], after the average")
   play_target: bool = setting(
@@ -146,6 +153,10 @@ class SearchConfig:
       raise SearchConfigError(
         "target_baseline needs the unclipped children (clip_targets: their clipped mean is not"
         " centred on the policy's)"
+      )
+    if self.lookahead_at == "root" and self.lazy:
+      raise SearchConfigError(
+        "lookahead_at root needs expand all (lazy expansion steps the root's children one by one)"
       )
     if self.temperature_mode == "softmax" and self.temperature <= 0:
       raise SearchConfigError(
@@ -179,12 +190,15 @@ class SearchConfig:
 
     expand="all": B*K for the root plus B*P*K per round, B*K*(S+1) in all; state_storage="nodes"
     adds the B*P leaves re-derived per round (B*S). expand="lazy": B*P per round, B*S.
-    lookahead=n steps every stepped child n more times.
+    lookahead=n steps every stepped child n more times (lookahead_at="root": the root's K only).
     """
     s, k, n = self.num_simulations, self.num_actions, self.lookahead
     if self.lazy:
       return batch_size * s * (1 + n)
-    steps = batch_size * k * (s + 1) * (1 + n)
+    if self.lookahead_at == "root":
+      steps = batch_size * k * ((s + 1) + n)
+    else:
+      steps = batch_size * k * (s + 1) * (1 + n)
     if not self.stores_children:
       steps += batch_size * s
     return steps
@@ -194,9 +208,11 @@ class SearchConfig:
     """Sequential batched env calls one decision makes (the real step not counted).
 
     expand="all": the root's, then one per round (two with state_storage="nodes");
-    expand="lazy": one per round. lookahead=n adds n calls wherever children are stepped.
+    expand="lazy": one per round. lookahead=n adds n calls wherever children are stepped (at
+    the root's expansion alone with lookahead_at="root").
     """
     n = self.lookahead
     if self.lazy:
       return self.num_rounds * (1 + n)
-    return (1 + n) + self.num_rounds * ((1 if self.stores_children else 2) + n)
+    deep = 0 if self.lookahead_at == "root" else n
+    return (1 + n) + self.num_rounds * ((1 if self.stores_children else 2) + deep)
