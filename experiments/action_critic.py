@@ -121,6 +121,12 @@ def fit(kind: str, obs, z, target, key, epochs: int, held_out):
   train = ~held_out
   scale = jnp.std(target[train])
   y = target / scale
+  if kind == "global":  # linear least squares, in closed form
+    design = jnp.concatenate([z, jnp.ones(z.shape[:1] + (1,))], -1)
+    coef = jnp.linalg.lstsq(design[train], y[train])[0]
+    resid = np.asarray(design @ coef - y)[np.asarray(held_out)]
+    r2 = 1.0 - np.var(resid) / np.var(np.asarray(y)[np.asarray(held_out)])
+    return (lambda o, zz: zz @ coef[:-1]), float(r2)
   params = model.init(key, obs[:1], z[:1])
   opt = optax.adam(3e-4)
   opt_state = opt.init(params)
