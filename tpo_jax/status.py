@@ -59,6 +59,7 @@ ROWS = (
   Row("reacher", "proving_ground/cpu_suite_mjx_s16_reacher_replay2_bounded"),
   Row("cartpole_swingup", "proving_ground/cpu_suite_mjx_s16_replay2_bounded"),
   Row("inverted_double_pendulum", "proving_ground/cpu_suite_mjx_idp_replay2_bounded"),
+  Row("hopper", "mujoco/hopper_cpu"),
   Row("hopper", "mujoco/superseded/hopper_cpu"),
   Row("hopper", "mujoco/superseded/table3_hopper_1m_h200"),
 )
