@@ -152,6 +152,15 @@ def fit(kind: str, obs, z, target, key, epochs: int, held_out):
   return (lambda o, zz: model.apply(params, o, zz)), float(r2)
 
 
+def finish(row: dict, t0: float, out: str | None) -> None:
+  """Prints the row (rounded) with its seconds, and appends it to `out` as one JSON line."""
+  row["seconds"] = round(time.time() - t0, 1)
+  print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}))
+  if out:
+    with open(out, "a") as f:
+      f.write(json.dumps(row) + "\n")
+
+
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
   p.add_argument("spec", help="a branch ablation spec whose PPO prefix is saved")
@@ -220,11 +229,7 @@ def main(argv=None):
       row[f"rank/{kind}_lambda{lam:g}"] = rank(pred)
       row[f"r2/{kind}_lambda{lam:g}"] = r2
       print(f"{kind} lambda {lam:g}: held-out R^2 {r2:.3f}, rank {rank(pred):.3f}", flush=True)
-  row["seconds"] = round(time.time() - t0, 1)
-  print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}))
-  if args.out:
-    with open(args.out, "a") as f:
-      f.write(json.dumps(row) + "\n")
+  finish(row, t0, args.out)
 
 
 if __name__ == "__main__":

@@ -111,11 +111,7 @@ def main(argv=None):
       f" mean {row[f'mean/hold{hold}']:.1f} ({time.time() - t0:.0f} s)",
       flush=True,
     )
-  row["seconds"] = round(time.time() - t0, 1)
-  print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}))
-  if args.out:
-    with open(args.out, "a") as f:
-      f.write(json.dumps(row) + "\n")
+  action_critic.finish(row, t0, args.out)
 
 
 if __name__ == "__main__":
