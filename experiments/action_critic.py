@@ -152,6 +152,17 @@ def fit(kind: str, obs, z, target, key, epochs: int, held_out):
   return (lambda o, zz: model.apply(params, o, zz)), float(r2)
 
 
+def roots_and_children(c, env, nets, state, key_roots, key_children, num_roots, max_time):
+  """Roots [R] of the policy's play at t < max_time, and K children per root drawn from the
+  policy as the search draws them: (roots, noise z [R, K, A], actions mu + sigma z [R, K, A])."""
+  roots = jax.jit(lambda k: search_quality.draw_roots(env, nets, state, k, num_roots, max_time))(
+    key_roots
+  )
+  mean, std = nets.policy(state.params, normalizer.normalize(state.obs_stats, roots.obs))
+  noise = jax.random.normal(key_children, (num_roots, c.search.num_actions, env.action_size))
+  return roots, noise, mean[:, None] + std[:, None] * noise
+
+
 def finish(row: dict, t0: float, out: str | None) -> None:
   """Prints the row (rounded) with its seconds, and appends it to `out` as one JSON line."""
   row["seconds"] = round(time.time() - t0, 1)
@@ -185,13 +196,10 @@ def main(argv=None):
   held_out = env_index >= int(0.9 * args.envs)
   print(f"data: {obs.shape[0]} transitions in {time.time() - t0:.0f} s", flush=True)
 
-  roots = jax.jit(
-    lambda k: search_quality.draw_roots(env, nets, state, k, args.roots, args.max_time)
-  )(key_roots)
-  mean, std = nets.policy(state.params, normalizer.normalize(state.obs_stats, roots.obs))
+  roots, noise, children = roots_and_children(
+    c, env, nets, state, key_roots, key_children, args.roots, args.max_time
+  )
   k = c.search.num_actions
-  noise = jax.random.normal(key_children, (args.roots, k, env.action_size))
-  children = mean[:, None] + std[:, None] * noise  # [R, K, A]
   q_true, _ = jax.jit(
     lambda r, a: search_quality.mc_values(
       env, nets, state, r, a, jax.random.PRNGKey(1), 1, c.search.discount, True

@@ -87,13 +87,10 @@ def main(argv=None):
   c, env, state = action_critic.prefix_state(spec, args.seed_index)
   nets = train_step.make_networks(c, env)
   key_roots, key_children = jax.random.split(jax.random.PRNGKey(0))
-  roots = jax.jit(
-    lambda k: search_quality.draw_roots(env, nets, state, k, args.roots, args.max_time)
-  )(key_roots)
-  mean, std = nets.policy(state.params, normalizer.normalize(state.obs_stats, roots.obs))
+  roots, _, children = action_critic.roots_and_children(
+    c, env, nets, state, key_roots, key_children, args.roots, args.max_time
+  )
   k = c.search.num_actions
-  noise = jax.random.normal(key_children, (args.roots, k, env.action_size))
-  children = mean[:, None] + std[:, None] * noise
   scale = normalizer.reward_scale(state.reward_stats) if c.normalize_rewards else 1.0
   row = {"spec": os.path.basename(args.spec), "key": spec.get("key", 0)}
   row.update(seed_index=args.seed_index, roots=args.roots, children=k)
