@@ -52,17 +52,6 @@ KEYS = (
 )
 
 
-def _fixed_sigma_actor(nets, params, sigma: float):
-  """The policy's mean plus N(0, sigma^2) noise: every branch played at one exploration level."""
-
-  def act(key, obs, state):
-    del state
-    mean = nets.policy(params, obs)[0]
-    return mean + sigma * jax.random.normal(key, mean.shape), {}
-
-  return act
-
-
 def _program(env_name, seeds, overrides, phases, spec):
   c = config_lib.make(env_name, overrides={"num_seeds": seeds, **overrides})
   env = envs.for_config(c)
@@ -75,7 +64,7 @@ def _program(env_name, seeds, overrides, phases, spec):
     act = agent.mean_actor(nets, state.params)
     out = {"eval": rollout.evaluate(env, act, state.obs_stats, key, num_envs)["eval/return"]}
     if sigma is not None:
-      noisy = _fixed_sigma_actor(nets, state.params, sigma)
+      noisy = agent.fixed_sigma_actor(nets, state.params, sigma)
       out["eval_sigma"] = rollout.evaluate(env, noisy, state.obs_stats, key, num_envs)[
         "eval/return"
       ]

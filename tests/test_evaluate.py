@@ -467,3 +467,19 @@ def test_gif_video_of_the_episode(hopper, tmp_path):
   assert video.n_frames == info["frames"] == len(range(0, frames.num_frames, 4))  # ~30 of 125 fps
   assert video.size == (160, 120)
   assert np.asarray(video.convert("RGB")).std() > 10
+
+
+def test_fixed_sigma_actor_is_the_mean_plus_common_noise(point_run):
+  """fixed_sigma_actor: mean + sigma * N(0, 1) from the key, whatever the policy's own std; at
+  sigma 0 it is the mean actor."""
+  one = agent.load_agent(point_run)
+  obs = jax.random.normal(jax.random.PRNGKey(1), (5, int(one.meta["observation_size"])))
+  key = jax.random.PRNGKey(2)
+  mean, std = one.networks.policy(one.params, obs)
+  noisy = agent.fixed_sigma_actor(one.networks, one.params, 0.3)(key, obs, None)[0]
+  np.testing.assert_allclose(noisy, mean + 0.3 * jax.random.normal(key, mean.shape), rtol=1e-6)
+  assert not np.allclose(std, 0.3)  # the policy's own std plays no part
+  still = agent.fixed_sigma_actor(one.networks, one.params, 0.0)(key, obs, None)[0]
+  np.testing.assert_array_equal(
+    still, agent.mean_actor(one.networks, one.params)(key, obs, None)[0]
+  )

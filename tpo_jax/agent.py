@@ -170,6 +170,20 @@ def make_policy(agent: Agent, deterministic: bool = True):
   return policy_fn
 
 
+def fixed_sigma_actor(
+  networks: networks_lib.Networks, params: networks_lib.Params, sigma: float
+) -> RolloutActFn:
+  """The policy's mean plus N(0, sigma^2) noise, whatever the policy's own std: every agent played
+  at one common exploration level. act(key, obs [B, O] normalised, state) -> (action [B, A], {})."""
+
+  def act(key, obs, state):
+    del state
+    mean = networks.policy(params, obs)[0]
+    return mean + sigma * jax.random.normal(key, mean.shape), {}
+
+  return act
+
+
 def load_policy(path: str, deterministic: bool = True):
   """Rebuilds a policy from a checkpoint directory alone (its saved config names the sizes).
 

@@ -1,0 +1,91 @@
+"""Every seed's final policy of several branches, played by its mean and at common noise levels.
+
+    python experiments/common_sigma.py runs/hopper-cpu-s0/ppo runs/hopper-cpu-literal-s0/tpo \
+        [...] --sigma 0 0.3 --episodes 128 --out F.jsonl
+
+Issue 39's test 2 asks whether a branch's training return rises because its policy improved or
+because its std fell. Each branch folder (a run's `ppo/` or `tpo/` branch, or a single-phase run)
+is read at its newest checkpoint, every vmapped seed of it; each seed's policy plays --episodes
+episodes from PRNGKey(--eval_seed), the same for every seed and branch, once per --sigma: the
+policy's mean plus N(0, sigma^2) noise (`agent.fixed_sigma_actor`; sigma 0 is the deterministic
+`eval/return`). Its own std, averaged over E reset states, is reported beside.
+
+Prints one JSON row per branch and a table; P(row > first branch) is over all pairs of seeds and
+"twins" counts seeds that beat the first branch's same seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+
+import jax
+import numpy as np
+
+from tpo_jax import agent as agent_lib
+from tpo_jax import cli, envs, normalizer
+from tpo_jax import rollout as rollout_lib
+
+
+def branch_returns(path: str, sigmas: list[float], episodes: int, eval_seed: int) -> dict:
+  """{"step", "std": [seeds], "returns": {sigma: [seeds]}} of the branch's newest checkpoint."""
+  agents = agent_lib.load_agents(path)
+  env = envs.for_config(agents[0].config)
+  key = jax.random.PRNGKey(eval_seed)
+  first_obs = jax.vmap(env.reset)(jax.random.split(key, episodes)).obs  # [E, O]
+  out = {"branch": path, "step": agents[0].step, "std": [], "returns": {s: [] for s in sigmas}}
+  for one in agents:
+    obs = normalizer.normalize(one.obs_stats, first_obs)
+    out["std"].append(float(np.mean(one.networks.policy(one.params, obs)[1])))
+    for sigma in sigmas:
+      act = (
+        agent_lib.fixed_sigma_actor(one.networks, one.params, sigma)
+        if sigma > 0
+        else agent_lib.mean_actor(one.networks, one.params)
+      )
+      fn = functools.partial(rollout_lib.evaluate, env, act, one.obs_stats, num_envs=episodes)
+      out["returns"][sigma].append(float(jax.jit(fn)(key)["eval/return"]))
+  return out
+
+
+def versus(rows: list[float], base: list[float]) -> tuple[float, str]:
+  """P(a row seed > a base seed) over all pairs (ties count half), and twins won."""
+  a, b = np.asarray(rows), np.asarray(base)
+  p = float(np.mean((a[:, None] > b[None, :]) + 0.5 * (a[:, None] == b[None, :])))
+  return p, f"{int(np.sum(a > b))}/{len(a)}"
+
+
+def main(argv: list[str] | None = None) -> None:
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+  p.add_argument("branches", nargs="+", help="branch folders; the first is the baseline")
+  p.add_argument("--sigma", type=float, nargs="+", default=[0.0, 0.3])
+  p.add_argument("--episodes", type=int, default=128)
+  p.add_argument("--eval_seed", type=int, default=10_000)
+  p.add_argument("--out", default=None, help="JSONL file the rows are appended to")
+  args = p.parse_args(argv)
+  cli.silence_import_noise(import_mujoco=True)
+  rows = [branch_returns(b, args.sigma, args.episodes, args.eval_seed) for b in args.branches]
+  base = rows[0]
+  for row in rows:
+    row["vs_first"] = {s: versus(row["returns"][s], base["returns"][s]) for s in args.sigma}
+    line = {**row, "returns": {str(s): v for s, v in row["returns"].items()}}
+    line["vs_first"] = {str(s): v for s, v in row["vs_first"].items()}
+    line.update(episodes=args.episodes, eval_seed=args.eval_seed)
+    print(json.dumps(line), flush=True)
+    if args.out:
+      with open(args.out, "a") as f:
+        f.write(json.dumps(line) + "\n")
+  head = " | ".join(f"σ = {s}: mean · P · twins" for s in args.sigma)
+  print(f"| branch | step | policy std | {head} |")
+  print("|---|---|---|" + "---|" * len(args.sigma))
+  for row in rows:
+    cells = " | ".join(
+      f"{np.mean(row['returns'][s]):.0f} · {row['vs_first'][s][0]:.2f} · {row['vs_first'][s][1]}"
+      for s in args.sigma
+    )
+    print(f"| {row['branch']} | {row['step']} | {np.mean(row['std']):.3f} | {cells} |")
+
+
+if __name__ == "__main__":
+  main()
