@@ -21,6 +21,7 @@ import functools
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from tpo_jax import agent as agent_lib
@@ -29,23 +30,33 @@ from tpo_jax import rollout as rollout_lib
 
 
 def branch_returns(path: str, sigmas: list[float], episodes: int, eval_seed: int) -> dict:
-  """{"step", "std": [seeds], "returns": {sigma: [seeds]}} of the branch's newest checkpoint."""
+  """{"step", "std": [seeds], "returns": {sigma: [seeds]}} of the branch's newest checkpoint.
+
+  The seeds' parameters and normalisers are stacked and evaluated in one vmapped program per
+  sigma, every seed on the same episodes."""
   agents = agent_lib.load_agents(path)
-  env = envs.for_config(agents[0].config)
+  env, nets = envs.for_config(agents[0].config), agents[0].networks
   key = jax.random.PRNGKey(eval_seed)
+  params = jax.tree.map(lambda *x: np.stack(x), *[a.params for a in agents])
+  obs_stats = jax.tree.map(lambda *x: np.stack(x), *[a.obs_stats for a in agents])
   first_obs = jax.vmap(env.reset)(jax.random.split(key, episodes)).obs  # [E, O]
-  out = {"branch": path, "step": agents[0].step, "std": [], "returns": {s: [] for s in sigmas}}
-  for one in agents:
-    obs = normalizer.normalize(one.obs_stats, first_obs)
-    out["std"].append(float(np.mean(one.networks.policy(one.params, obs)[1])))
-    for sigma in sigmas:
-      act = (
-        agent_lib.fixed_sigma_actor(one.networks, one.params, sigma)
-        if sigma > 0
-        else agent_lib.mean_actor(one.networks, one.params)
-      )
-      fn = functools.partial(rollout_lib.evaluate, env, act, one.obs_stats, num_envs=episodes)
-      out["returns"][sigma].append(float(jax.jit(fn)(key)["eval/return"]))
+
+  def std(params, obs_stats):  # the policy's own std, mean over E reset states and A
+    return jnp.mean(nets.policy(params, normalizer.normalize(obs_stats, first_obs))[1])
+
+  def returns(sigma, params, obs_stats):
+    act = (
+      agent_lib.fixed_sigma_actor(nets, params, sigma)
+      if sigma > 0
+      else agent_lib.mean_actor(nets, params)
+    )
+    return rollout_lib.evaluate(env, act, obs_stats, key, episodes)["eval/return"]
+
+  out = {"branch": path, "step": agents[0].step, "returns": {}}
+  out["std"] = np.asarray(jax.jit(jax.vmap(std))(params, obs_stats)).tolist()
+  for sigma in sigmas:
+    fn = jax.jit(jax.vmap(functools.partial(returns, sigma)))
+    out["returns"][sigma] = np.asarray(fn(params, obs_stats)).tolist()
   return out
 
 
