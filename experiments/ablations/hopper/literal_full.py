@@ -4,12 +4,13 @@
 
 The three branches of seeds 0-4 from the 1M pair's switch checkpoint (the screens' README says
 how they were trained): PPO is the pair's own PPO branch (experiments/results/mujoco/hopper_cpu/),
-the literal reading and its placebo are `literal_full/{literal,placebo}.metrics.jsonl` here
-(--copy RUNS copies them from RUNS/hopper-cpu-{literal,placebo}-s0/ first). Writes
-`literal_full.md` (per-seed table at the first evaluation after the switch and at the end, the
-rule's verdict) and `literal_full.png` (train/return, the policy's eval/return and its std,
-mean over seeds). The common-σ column comes from `experiments/common_sigma.py` (its rows in
-`literal_full/common_sigma.jsonl`, read when present).
+the literal reading and its placebo are the train.py runs in
+experiments/results/mujoco/hopper_cpu_literal/{literal,placebo}/ (--copy RUNS copies their
+config.json, metrics.jsonl and final_metrics.json from RUNS/hopper-cpu-{literal,placebo}-s0/
+first). Writes there `table.md` (per seed at the first evaluation after the switch and at the
+end, and the rule's verdict) and `curves.png` (train/return, the policy's eval/return and its
+std, mean over seeds). The final policies at a common σ come from `experiments/common_sigma.py`
+(its rows in that folder's `common_sigma.jsonl`, read when present).
 """
 
 from __future__ import annotations
@@ -28,9 +29,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(HERE)))
 PPO = os.path.join(
   ROOT, "experiments/results/mujoco/hopper_cpu/hopper/base/seeds0_1_2_3_4/ppo/metrics.jsonl"
 )
-ARMS = {"ppo": PPO} | {
-  a: os.path.join(HERE, "literal_full", f"{a}.metrics.jsonl") for a in ("literal", "placebo")
-}
+OUT = os.path.join(ROOT, "experiments/results/mujoco/hopper_cpu_literal")
+ARMS = {"ppo": PPO} | {a: os.path.join(OUT, a, "metrics.jsonl") for a in ("literal", "placebo")}
 SEEDS, SWITCH, FIRST_EVAL, END = 5, 244, 293, 488
 
 
@@ -60,7 +60,11 @@ def main(argv: list[str] | None = None) -> None:
   args = p.parse_args(argv)
   if args.copy:
     for arm in ("literal", "placebo"):
-      shutil.copy(os.path.join(args.copy, f"hopper-cpu-{arm}-s0", "metrics.jsonl"), ARMS[arm])
+      os.makedirs(os.path.join(OUT, arm), exist_ok=True)
+      for name in ("config.json", "metrics.jsonl", "final_metrics.json"):
+        source = os.path.join(args.copy, f"hopper-cpu-{arm}-s0", name)
+        if os.path.exists(source):
+          shutil.copy(source, os.path.join(OUT, arm, name))
   rows = {arm: _rows(path) for arm, path in ARMS.items()}
   last = min(max(r) for r in rows.values())
   at = {"first": FIRST_EVAL, "end": min(END, last)}
@@ -98,7 +102,7 @@ def main(argv: list[str] | None = None) -> None:
       f"{'yes' if a >= 0.75 else 'no'} (best P {a:.2f}); (b) policy P ≤ 0.5 at the end: "
       + ("–" if b is None else f"{'yes' if b <= 0.5 else 'no'} (P {b:.2f})")
     )
-  sigma_rows = os.path.join(HERE, "literal_full", "common_sigma.jsonl")
+  sigma_rows = os.path.join(OUT, "common_sigma.jsonl")
   if os.path.exists(sigma_rows):
     lines += ["", "Final policies on 128 common episodes (`experiments/common_sigma.py`):", ""]
     lines += [
@@ -114,10 +118,10 @@ def main(argv: list[str] | None = None) -> None:
         ]
         lines.append(f"| {r['branch']} | {np.mean(r['std']):.3f} | " + " | ".join(cells) + " |")
   text = "\n".join(lines) + "\n"
-  with open(os.path.join(HERE, "literal_full.md"), "w") as f:
+  with open(os.path.join(OUT, "table.md"), "w") as f:
     f.write(text)
   print(text)
-  _plot(rows, os.path.join(HERE, "literal_full.png"))
+  _plot(rows, os.path.join(OUT, "curves.png"))
 
 
 def _plot(rows: dict, path: str) -> None:
