@@ -91,6 +91,23 @@ def main(argv: list[str] | None = None) -> None:
         cells += [" / ".join(f"{v:.0f}" for v in x), f"{pv:.2f}, {int(np.sum(x > y))}/{SEEDS}"]
       std = f"{_std(row):.3f}" if row else "–"
       lines.append(f"| {arm} | {it} | " + " | ".join(cells) + f" | {std} |")
+  lines += [
+    "",
+    "Post hoc (not in the rule): each TPO arm at the iteration where its mean train/return peaks.",
+    "",
+    "| arm | iteration | train/return | P, twins | PPO's train/return there |",
+    "|---|---|---|---|---|",
+  ]
+  for arm in ("literal", "placebo"):
+    peak = max(rows[arm], key=lambda i: rows[arm][i]["train/return"])
+    x, y = _seeds(rows[arm][peak], "train/return"), _seeds(rows["ppo"][peak], "train/return")
+    lines.append(
+      f"| {arm} | {peak} | "
+      + " / ".join(f"{v:.0f}" for v in x)
+      + f" | {_p(x, y):.2f}, {int(np.sum(x > y))}/{SEEDS} | "
+      + " / ".join(f"{v:.0f}" for v in y)
+      + " |"
+    )
   lines += ["", "The rule (the screens' README, written before the runs):", ""]
   for arm in ("literal", "placebo"):
     a = max(
@@ -135,7 +152,10 @@ def _plot(rows: dict, path: str) -> None:
     its = sorted(series)
     axes[0].plot(its, [series[i]["train/return"] for i in its], label=arm)
     evals = [i for i in its if "eval/return" in series[i]]
-    axes[1].plot(evals, [series[i]["eval/return"] for i in evals], marker="o", label=arm)
+    values = [series[i]["eval/return"] for i in evals]
+    if arm != "ppo" and SWITCH in rows["ppo"]:  # every arm starts from PPO's switch checkpoint
+      evals, values = [SWITCH, *evals], [rows["ppo"][SWITCH]["eval/return"], *values]
+    axes[1].plot(evals, values, marker="o", label=arm)
     axes[2].plot(its, [_std(series[i]) for i in its], label=arm)
   titles = (
     "train/return (TPO arms: the search's play)",
