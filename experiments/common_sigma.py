@@ -8,7 +8,8 @@ because its std fell. Each branch folder (a run's `ppo/` or `tpo/` branch, or a 
 is read at its newest checkpoint, every vmapped seed of it; each seed's policy plays --episodes
 episodes from PRNGKey(--eval_seed), the same for every seed and branch, once per --sigma: the
 policy's mean plus N(0, sigma^2) noise (`agent.fixed_sigma_actor`; sigma 0 is the deterministic
-`eval/return`). Its own std, averaged over E reset states, is reported beside.
+`eval/return`). The policy's own std over the states it visits is training's
+`ppo/policy_std` / `tpo/policy_std`.
 
 Prints one JSON row per branch and a table; P(row > first branch) is over all pairs of seeds and
 "twins" counts seeds that beat the first branch's same seed.
@@ -21,16 +22,15 @@ import functools
 import json
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from tpo_jax import agent as agent_lib
-from tpo_jax import cli, envs, normalizer
+from tpo_jax import cli, envs
 from tpo_jax import rollout as rollout_lib
 
 
 def branch_returns(path: str, sigmas: list[float], episodes: int, eval_seed: int) -> dict:
-  """{"step", "std": [seeds], "returns": {sigma: [seeds]}} of the branch's newest checkpoint.
+  """{"step", "returns": {sigma: [seeds]}} of the branch's newest checkpoint.
 
   The seeds' parameters and normalisers are stacked and evaluated in one vmapped program per
   sigma, every seed on the same episodes."""
@@ -39,10 +39,6 @@ def branch_returns(path: str, sigmas: list[float], episodes: int, eval_seed: int
   key = jax.random.PRNGKey(eval_seed)
   params = jax.tree.map(lambda *x: np.stack(x), *[a.params for a in agents])
   obs_stats = jax.tree.map(lambda *x: np.stack(x), *[a.obs_stats for a in agents])
-  first_obs = jax.vmap(env.reset)(jax.random.split(key, episodes)).obs  # [E, O]
-
-  def std(params, obs_stats):  # the policy's own std, mean over E reset states and A
-    return jnp.mean(nets.policy(params, normalizer.normalize(obs_stats, first_obs))[1])
 
   def returns(sigma, params, obs_stats):
     act = (
@@ -53,7 +49,6 @@ def branch_returns(path: str, sigmas: list[float], episodes: int, eval_seed: int
     return rollout_lib.evaluate(env, act, obs_stats, key, episodes)["eval/return"]
 
   out = {"branch": path, "step": agents[0].step, "returns": {}}
-  out["std"] = np.asarray(jax.jit(jax.vmap(std))(params, obs_stats)).tolist()
   for sigma in sigmas:
     fn = jax.jit(jax.vmap(functools.partial(returns, sigma)))
     out["returns"][sigma] = np.asarray(fn(params, obs_stats)).tolist()
@@ -88,14 +83,14 @@ def main(argv: list[str] | None = None) -> None:
       with open(args.out, "a") as f:
         f.write(json.dumps(line) + "\n")
   head = " | ".join(f"σ = {s}: mean · P · twins" for s in args.sigma)
-  print(f"| branch | step | policy std | {head} |")
-  print("|---|---|---|" + "---|" * len(args.sigma))
+  print(f"| branch | step | {head} |")
+  print("|---|---|" + "---|" * len(args.sigma))
   for row in rows:
     cells = " | ".join(
       f"{np.mean(row['returns'][s]):.0f} · {row['vs_first'][s][0]:.2f} · {row['vs_first'][s][1]}"
       for s in args.sigma
     )
-    print(f"| {row['branch']} | {row['step']} | {np.mean(row['std']):.3f} | {cells} |")
+    print(f"| {row['branch']} | {row['step']} | {cells} |")
 
 
 if __name__ == "__main__":

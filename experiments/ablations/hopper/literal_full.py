@@ -123,17 +123,18 @@ def main(argv: list[str] | None = None) -> None:
   if os.path.exists(sigma_rows):
     lines += ["", "Final policies on 128 common episodes (`experiments/common_sigma.py`):", ""]
     lines += [
-      "| branch | policy std | mean action | P, twins | σ = 0.3 | P, twins |",
-      "|---|---|---|---|---|---|",
+      "| branch | mean action, per seed | mean | P, twins | σ = 0.3, per seed | mean | P, twins |",
+      "|---|---|---|---|---|---|---|",
     ]
     with open(sigma_rows) as f:
       for line in f:
         r = json.loads(line)
         cells = [
-          f"{np.mean(r['returns'][s]):.0f} | {r['vs_first'][s][0]:.2f}, {r['vs_first'][s][1]}"
+          " / ".join(f"{v:.0f}" for v in r["returns"][s])
+          + f" | {np.mean(r['returns'][s]):.0f} | {r['vs_first'][s][0]:.2f}, {r['vs_first'][s][1]}"
           for s in ("0.0", "0.3")
         ]
-        lines.append(f"| {r['branch']} | {np.mean(r['std']):.3f} | " + " | ".join(cells) + " |")
+        lines.append(f"| {r['branch']} | " + " | ".join(cells) + " |")
   text = "\n".join(lines) + "\n"
   with open(os.path.join(OUT, "table.md"), "w") as f:
     f.write(text)
