@@ -27,6 +27,7 @@ import numpy as np
 from tpo_jax import agent as agent_lib
 from tpo_jax import cli, envs
 from tpo_jax import rollout as rollout_lib
+from tpo_jax.stats import probability_of_improvement
 
 
 def branch_returns(path: str, sigmas: list[float], episodes: int, eval_seed: int) -> dict:
@@ -58,8 +59,7 @@ def branch_returns(path: str, sigmas: list[float], episodes: int, eval_seed: int
 def versus(rows: list[float], base: list[float]) -> tuple[float, str]:
   """P(a row seed > a base seed) over all pairs (ties count half), and twins won."""
   a, b = np.asarray(rows), np.asarray(base)
-  p = float(np.mean((a[:, None] > b[None, :]) + 0.5 * (a[:, None] == b[None, :])))
-  return p, f"{int(np.sum(a > b))}/{len(a)}"
+  return float(probability_of_improvement([a[None], b[None]])[0]), f"{int(np.sum(a > b))}/{len(a)}"
 
 
 def main(argv: list[str] | None = None) -> None:
