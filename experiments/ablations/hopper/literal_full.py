@@ -50,6 +50,15 @@ def _p(x: np.ndarray, y: np.ndarray) -> float:
   return float(probability_of_improvement([x[None], y[None]])[0])
 
 
+def _vs(x: np.ndarray, y: np.ndarray) -> str:
+  """ "P, twins": P(x > y) over all pairs of seeds, and seeds above the same seed of y."""
+  return f"{_p(x, y):.2f}, {int(np.sum(x > y))}/{SEEDS}"
+
+
+def _per_seed(x) -> str:
+  return " / ".join(f"{v:.0f}" for v in x)
+
+
 def _std(row: dict) -> float:
   return row.get("tpo/policy_std", row.get("ppo/policy_std", float("nan")))
 
@@ -86,9 +95,8 @@ def main(argv: list[str] | None = None) -> None:
         if x is None:
           cells += ["–", "–"]
           continue
-        pv = _p(x, y)
-        verdict[(arm, label, key)] = pv
-        cells += [" / ".join(f"{v:.0f}" for v in x), f"{pv:.2f}, {int(np.sum(x > y))}/{SEEDS}"]
+        verdict[(arm, label, key)] = _p(x, y)
+        cells += [_per_seed(x), _vs(x, y)]
       std = f"{_std(row):.3f}" if row else "–"
       lines.append(f"| {arm} | {it} | " + " | ".join(cells) + f" | {std} |")
   lines += [
@@ -101,13 +109,7 @@ def main(argv: list[str] | None = None) -> None:
   for arm in ("literal", "placebo"):
     peak = max(rows[arm], key=lambda i: rows[arm][i]["train/return"])
     x, y = _seeds(rows[arm][peak], "train/return"), _seeds(rows["ppo"][peak], "train/return")
-    lines.append(
-      f"| {arm} | {peak} | "
-      + " / ".join(f"{v:.0f}" for v in x)
-      + f" | {_p(x, y):.2f}, {int(np.sum(x > y))}/{SEEDS} | "
-      + " / ".join(f"{v:.0f}" for v in y)
-      + " |"
-    )
+    lines.append(f"| {arm} | {peak} | {_per_seed(x)} | {_vs(x, y)} | {_per_seed(y)} |")
   lines += ["", "The rule (the screens' README, written before the runs):", ""]
   for arm in ("literal", "placebo"):
     a = max(
@@ -130,7 +132,7 @@ def main(argv: list[str] | None = None) -> None:
       for line in f:
         r = json.loads(line)
         cells = [
-          " / ".join(f"{v:.0f}" for v in r["returns"][s])
+          _per_seed(r["returns"][s])
           + f" | {np.mean(r['returns'][s]):.0f} | {r['vs_first'][s][0]:.2f}, {r['vs_first'][s][1]}"
           for s in ("0.0", "0.3")
         ]
