@@ -82,6 +82,17 @@ def load(task: str, path: str | None, overrides: dict):
   return c, env, state
 
 
+def load_prefix(spec_path: str, seed_index: int, overrides: dict):
+  """(config, env, TrainState) of one seed of a branch ablation's cached PPO prefix."""
+  import action_critic  # it imports this module
+
+  with open(spec_path) as f:
+    spec = json.load(f)
+  c, _, state = action_critic.prefix_state(spec, seed_index)
+  c = config_lib.with_overrides(c, {"num_seeds": 1, **overrides})
+  return c, envs.for_config(c), state
+
+
 def _policy(nets, state):
   return lambda obs: nets.policy(state.params, normalizer.normalize(state.obs_stats, obs))
 
@@ -305,6 +316,13 @@ def main(argv=None):
     default=None,
     help="a single-seed run's checkpoints folder; default: tests/data/<task>_ppo/checkpoints",
   )
+  p.add_argument(
+    "--prefix",
+    default=None,
+    help="instead of --checkpoint: a branch ablation spec whose cached PPO prefix (.cache/prefix/)"
+    " is read, one seed of it (--seed_index)",
+  )
+  p.add_argument("--seed_index", type=int, default=0, help="with --prefix: which vmapped seed")
   p.add_argument("--configs", nargs="+", default=["default"], help="k=v,k=v or 'default'")
   p.add_argument("--roots", type=int, default=128)
   p.add_argument("--rollouts", type=int, default=16)
@@ -333,7 +351,10 @@ def main(argv=None):
   for text in args.configs:
     t0 = time.time()
     overrides = parse_overrides(text)
-    c, env, state = load(args.task, args.checkpoint, overrides)
+    if args.prefix:
+      c, env, state = load_prefix(args.prefix, args.seed_index, overrides)
+    else:
+      c, env, state = load(args.task, args.checkpoint, overrides)
     nets = train_step.make_networks(c, env)
     key_roots, key_score = jax.random.split(jax.random.PRNGKey(args.seed))
     max_time = args.max_time or max(env.episode_length - 10, 1)
@@ -352,6 +373,8 @@ def main(argv=None):
     )
     row = {
       "task": args.task,
+      "prefix": args.prefix and os.path.basename(args.prefix),
+      "seed_index": args.seed_index if args.prefix else None,
       "config": text,
       "search": dataclasses.asdict(c.search),
       "roots": args.roots,

@@ -296,6 +296,43 @@ def test_regularized_mean_target_is_the_mean_of_pi_bar():
   assert np.mean(np.argmax(pi, -1) == np.argmax(reg_out.visits, -1)) > 0.9
 
 
+def test_softmax_weights_hand_checked():
+  """tree.softmax_weights on one node by hand: Q = (0, 1, 2, 3, -50), the last child fallen.
+  median 1, absolute deviations (1, 0, 1, 2, 51), MAD 1, s = 1.4826; z = (Q - 3) / s =
+  (-2.0235, -1.3490, -0.6745, 0, -35.7); softmax (0.0695, 0.1365, 0.2680, 0.5260, 0). A std for
+  s (19.8 here, from the fallen child alone) would give the living four 0.23-0.26: the signal
+  flattened. Equal Q gives 1/K; a large temperature, nearly 1/K."""
+  q = jnp.asarray([0.0, 1.0, 2.0, 3.0, -50.0])
+  w = np.asarray(tree_lib.softmax_weights(q, 1.0))
+  np.testing.assert_allclose(w, [0.0695, 0.1365, 0.2680, 0.5260, 0.0], atol=2e-4)
+  np.testing.assert_allclose(np.asarray(tree_lib.softmax_weights(jnp.full(4, 7.0), 1.0)), 0.25)
+  hot = np.asarray(tree_lib.softmax_weights(q[:4], 1e3))
+  np.testing.assert_allclose(hot, 0.25, atol=1e-3)
+  cold = np.asarray(tree_lib.softmax_weights(q, 0.05))
+  assert cold[3] > 0.999  # the best child
+
+
+def test_softmax_mean_target_weights_the_children_by_their_q():
+  """mean_target="softmax": the same search and sigma_TS; mu_TS is the children's mean under
+  tree.softmax_weights of their raw Q, so it moves toward the better children as the visits'
+  mean does, with weights that read every child's Q."""
+  base = dataclasses.replace(REFERENCE_CONFIGS["all-nodes-uniform"], num_simulations=16)
+  roots = make_roots(5, time=ENV.episode_length - 1)
+  visits_out = run(base, roots)
+  soft = run(dataclasses.replace(base, mean_target="softmax", q_temperature=0.5), roots)
+  np.testing.assert_array_equal(visits_out.visits, soft.visits)
+  np.testing.assert_array_equal(visits_out.std, soft.std)
+  q = np.asarray(soft.children_q)
+  centre = np.median(q, -1, keepdims=True)
+  s = 1.4826 * np.median(np.abs(q - centre), -1, keepdims=True)
+  w = np.exp((q - q.max(-1, keepdims=True)) / (0.5 * s))
+  w = w / w.sum(-1, keepdims=True)
+  expected = np.sum(w[..., None] * np.asarray(soft.children_actions), axis=1)
+  np.testing.assert_allclose(soft.mean, expected, rtol=1e-4, atol=1e-5)
+  # on the one-step bandit roots the best child by Q is the one the weights favour most
+  assert np.all(np.argmax(w, -1) == np.argmax(q, -1))
+
+
 def test_policy_mean_target_keeps_the_search_and_targets_the_policy_mean():
   """mean_target="policy" (the frozen control): the same tree, played child and sigma_TS; mu_TS
   is the searching policy's mean at the root, whatever the visits say."""

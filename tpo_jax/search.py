@@ -473,6 +473,8 @@ def search(
     q_puct = jax.vmap(at_root)(tree, q)
     priors = tree.children_priors[:, Tree.ROOT_INDEX]
     mean_weights = tree_lib.regularized_policy(q_puct, priors, visits, config.c_puct)
+  elif config.mean_target == "softmax":  # raw Q: the weights are scale-free
+    mean_weights = tree_lib.softmax_weights(q, config.q_temperature)
   mean, std = tree_lib.root_statistics(tree, config.sigma_target, clip, mean_weights)
   actions = tree.children_actions[:, Tree.ROOT_INDEX]  # [B, K, A]
   # The searching policy at the root (XLA drops it where no option below reads it).

@@ -19,7 +19,8 @@ STORAGES = ("edges", "nodes")
 TEMPERATURE_MODES = ("threshold", "softmax", "greedy")
 Q_TRANSFORMS = ("none", "minmax", "siblings")  # tree.Q_TRANSFORM_FNS implements each
 SIGMA_TARGETS = ("visits", "smoothed", "unbiased", "policy", "bounded")  # tree.root_statistics
-MEAN_TARGETS = ("visits", "regularized", "policy")  # Eq. (3), tree.regularized_policy, or mu itself
+# Eq. (3), tree.regularized_policy, tree.softmax_weights, or mu itself
+MEAN_TARGETS = ("visits", "regularized", "softmax", "policy")
 TARGET_BASELINES = ("none", "uniform", "priors")  # tree.baselined_mean
 LOOKAHEAD_AT = ("all", "root")  # which stepped children `lookahead` rolls out
 
@@ -103,10 +104,18 @@ class SearchConfig:
   mean_target: str = setting(
     "visits",
     "weights of mu_TS over the root's children: visits (Eq. 3) or regularized (the policy the"
-    " visits approximate, Grill et al. 2020); policy: mu_TS is the searching policy's own mean, a"
-    " control that keeps the search's play and sigma_TS and takes the search out of the mean's"
-    " target (docs/fidelity.md)",
+    " visits approximate, Grill et al. 2020); softmax: a softmax of the children's Q in units of"
+    " their spread (q_temperature; MPPI's weights); policy: mu_TS is the searching policy's own"
+    " mean, a control that keeps the search's play and sigma_TS and takes the search out of the"
+    " mean's target (docs/fidelity.md)",
     one_of(MEAN_TARGETS),
+  )
+  q_temperature: float = setting(
+    1.0,
+    "mean_target=softmax: w_k ~ exp((Q_k - max Q) / (q_temperature * s)) over the root's"
+    " children, s their Q's spread (median absolute deviation; small: the best child, large:"
+    " their plain mean)",
+    positive(),
   )
   target_baseline: str = setting(
     "none",

@@ -493,6 +493,24 @@ def regularized_policy(
   return pi / jnp.sum(pi, axis=-1, keepdims=True)
 
 
+def softmax_weights(q: jax.Array, temperature: float) -> jax.Array:
+  """MPPI's / CEM's weights over a node's K children from their Q alone, scale-free:
+
+    w_k = exp(z_k / temperature) / sum_b exp(z_b / temperature),
+    z_k = (Q_k - max Q) / s,  s = 1.4826 * median_k |Q_k - median Q|
+
+  s is the children's spread by the median absolute deviation (the std for Gaussian Q), so one
+  fallen child (Q = r, far below its living siblings) gets weight ~0 without flattening the
+  others' differences as a std or min-max would. The children were drawn from the policy, so no
+  prior multiplies them. A node whose children's Q are (nearly) equal gets ~1/K each.
+  q [..., K] -> [..., K].
+  """
+  centre = jnp.median(q, axis=-1, keepdims=True)
+  spread = 1.4826 * jnp.median(jnp.abs(q - centre), axis=-1, keepdims=True)
+  z = (q - jnp.max(q, axis=-1, keepdims=True)) / jnp.maximum(spread, 1e-6)
+  return jax.nn.softmax(z / temperature, axis=-1)
+
+
 def root_statistics(
   tree: Tree,
   sigma_target: str = "visits",
