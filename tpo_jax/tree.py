@@ -502,7 +502,8 @@ def softmax_weights(q: jax.Array, temperature: float) -> jax.Array:
   s is the children's spread by the median absolute deviation (the std for Gaussian Q), so one
   fallen child (Q = r, far below its living siblings) gets weight ~0 without flattening the
   others' differences as a std or min-max would. The children were drawn from the policy, so no
-  prior multiplies them. A node whose children's Q are (nearly) equal gets ~1/K each.
+  prior multiplies them. Children with equal Q get 1/K each; since the weights are scale-free,
+  tiny differences between Q weigh as much as large ones (the temperature is the only knob).
   q [..., K] -> [..., K].
   """
   centre = jnp.median(q, axis=-1, keepdims=True)
