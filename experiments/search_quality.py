@@ -311,12 +311,13 @@ def parse_overrides(text: str) -> dict:
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
   p.add_argument("--task", default="reacher")
-  p.add_argument(
+  source = p.add_mutually_exclusive_group()
+  source.add_argument(
     "--checkpoint",
     default=None,
     help="a single-seed run's checkpoints folder; default: tests/data/<task>_ppo/checkpoints",
   )
-  p.add_argument(
+  source.add_argument(
     "--prefix",
     default=None,
     help="instead of --checkpoint: a branch ablation spec whose cached PPO prefix (.cache/prefix/)"
@@ -372,7 +373,7 @@ def main(argv=None):
       args.lookahead,
     )
     row = {
-      "task": args.task,
+      "task": c.env,  # the checkpoint's or the prefix's own, whatever --task says
       "prefix": args.prefix and os.path.basename(args.prefix),
       "seed_index": args.seed_index if args.prefix else None,
       "config": text,
