@@ -52,8 +52,8 @@ sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 
 import make_guard_checkpoint as fixture  # noqa: E402
 
-from tpo_jax import checkpoint, envs, normalizer, train_step  # noqa: E402
 from tpo_jax import config as config_lib  # noqa: E402
+from tpo_jax import envs, normalizer, train_step  # noqa: E402
 from tpo_jax import networks as networks_lib  # noqa: E402
 from tpo_jax import search as search_lib  # noqa: E402
 from tpo_jax import train as train_cli  # noqa: E402
@@ -77,8 +77,9 @@ def load(task: str, path: str | None, overrides: dict):
     raise SystemExit(f"{path}: holds {c.num_seeds} vmapped seeds; this probe reads one")
   env = envs.for_config(c)
   init_fn, _ = train_step.make_train_step(c, env, ("tpo",))
-  target = jax.jit(init_fn)(jax.random.PRNGKey(1))
-  state, _ = checkpoint.restore(path, target, train_cli._expected_meta(c, env))
+  # restore_state reads a PPO checkpoint (no replay rollouts) into a TPO state of any replay size.
+  target = jax.eval_shape(init_fn, jax.random.PRNGKey(1))
+  state = train_cli.restore_state(c, target, path, train_cli._expected_meta(c, env))
   return c, env, state
 
 
