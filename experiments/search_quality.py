@@ -380,6 +380,7 @@ def main(argv=None):
       "config": text,
       "search": dataclasses.asdict(c.search),
       "roots": args.roots,
+      "max_time": max_time,
       "rollouts": args.rollouts,
       "follow": args.follow,
       "seed": args.seed,
