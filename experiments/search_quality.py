@@ -18,6 +18,9 @@ candidates below all follow the same M noise sequences). It then asks what a dec
                   along the mean unit slope of a least-squares fit of the search's Q over the
                   children (Q as a local gradient). step/* is each target's distance
                   from the policy mean in its stds.
+  gain/ppo_N, gain/tpo_N   (with --ppo_iterations / --tpo_iterations N ...) the same for the
+                  policy's mean after N more PPO or TPO iterations from the loaded state: what
+                  that much of each update realises per decision, beside the targets above.
   target/scatter  the std of mu_TS over the `repeats` searches of a root, in the policy's stds
                   (the noise Eq. 8 fits); target/shift the distance of their mean from the
                   policy's (the signal), the same units.
@@ -210,7 +213,10 @@ def score(
   deterministic: bool = False,
   repeats: int = 8,
   lookahead_steps=(),
+  continued=None,
 ) -> dict:
+  """`continued`: {name: [R, A]} further candidate actions scored as gain/<name> (the means of
+  the policy after more training, `continued_means`)."""
   nets = train_step.make_networks(c, env)
   key_search, key_mc = jax.random.split(key)
   scale = normalizer.reward_scale(state.reward_stats) if c.normalize_rewards else 1.0
@@ -242,6 +248,7 @@ def score(
     "greedy_expected": greedy_bar.mean(0),
     "mu_ts_expected_x2": mean + 2 * (mu_bar - mean),
     "mu_ts_expected_x4": mean + 4 * (mu_bar - mean),
+    **(continued or {}),
   }
   candidates = jnp.stack(list(extra.values()), axis=1)  # [R, E, A]
   candidates = jnp.concatenate([out.children_actions, candidates], axis=1)  # [R, K + E, A]
@@ -288,6 +295,7 @@ def score(
     "step/played_expected": step(outs.action.mean(0)),
     "step/greedy_expected": step(greedy_bar.mean(0)),
     "step/slope_step": step(mean + 0.25 * std * unit.mean(0)),
+    **{f"step/{name}": step(target) for name, target in (continued or {}).items()},
     "q/rank_corr": float(jnp.nanmean(rank)),
     **lookahead,
     "q/rank_corr_visits": float(jnp.mean(jax.vmap(_corr)(_ranks(out.visits * 1.0), q_children))),
@@ -300,6 +308,22 @@ def score(
     ),
     "roots_with_3_visited": int(jnp.sum(jnp.sum(out.visits > 0, -1) > 2)),
   }
+
+
+def continued_means(c, env, state, roots, phase: str, iterations) -> dict:
+  """{f"{phase}_{n}": [R, A]}: the policy's mean action at the roots after n more iterations of
+  `phase` ("ppo" or "tpo", the config's own search) from `state`, for each n in `iterations`,
+  with the normaliser those iterations left. Scored at the same roots and followed by the
+  unchanged policy's mean, gain/<phase>_<n> is what n iterations of that update are worth per
+  decision, on the scale of gain/mu_ts_expected (the fixed point Eq. 8 regresses to)."""
+  nets = train_step.make_networks(c, env)
+  step = jax.jit(train_step.make_train_step(c, env, (phase,))[1])
+  out, flag = {}, jnp.asarray(phase == "tpo")
+  for n in range(1, max(iterations) + 1):
+    state, _ = step(state, flag)
+    if n in iterations:
+      out[f"{phase}_{n}"] = _policy(nets, state)(roots.obs)[0]
+  return out
 
 
 def parse_overrides(text: str) -> dict:
@@ -348,6 +372,14 @@ def main(argv=None):
     " (Q^mu: what the deterministic policy's eval/return sees; noise-free on deterministic"
     " physics, so --rollouts 1 suffices)",
   )
+  for phase in ("ppo", "tpo"):
+    p.add_argument(
+      f"--{phase}_iterations",
+      type=int,
+      nargs="*",
+      default=(),
+      help=f"also score the policy's mean after n more {phase.upper()} iterations (gain/{phase}_n)",
+    )
   p.add_argument("--out", default=None, help="append one JSON line per config")
   args = p.parse_args(argv)
   for text in args.configs:
@@ -362,6 +394,11 @@ def main(argv=None):
     max_time = args.max_time or max(env.episode_length - 10, 1)
     draw = functools.partial(draw_roots, env, nets, state, num_roots=args.roots, max_time=max_time)
     roots = jax.jit(draw)(key_roots)
+    continued = {}
+    for phase in ("ppo", "tpo"):
+      if getattr(args, f"{phase}_iterations"):
+        n = getattr(args, f"{phase}_iterations")
+        continued.update(continued_means(c, env, state, roots, phase, n))
     result = score(
       c,
       env,
@@ -372,6 +409,7 @@ def main(argv=None):
       args.follow == "mean",
       args.repeats,
       args.lookahead,
+      continued,
     )
     row = {
       "task": c.env,  # the checkpoint's or the prefix's own, whatever --task says

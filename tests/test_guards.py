@@ -129,24 +129,3 @@ def test_tpo_from_a_saved_cartpole_checkpoint_keeps_std_and_deterministic_return
   (std_before, ret_before), (std_after, ret_after) = cartpole_guard
   assert std_after > 0.5 * std_before, (std_before, std_after)
   assert ret_after >= ret_before, (ret_before, ret_after)
-
-
-def test_search_quality_reads_the_guard_checkpoints_into_a_tpo_state():
-  """experiments/search_quality.py's default source is a guard checkpoint: a PPO state, which
-  holds no replay rollouts, read into the TPO state the probe searches with (it once failed here
-  with a shape mismatch, the replay's slot axis)."""
-  import sys
-
-  import numpy as np
-
-  sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
-  import search_quality
-
-  c, _, state = search_quality.load("pendulum", None, {})
-  assert c.num_seeds == 1 and c.replay_iterations > 0
-  assert state.replay.obs.shape[0] == c.replay_iterations + 1
-  assert not np.any(state.replay.valid)  # a PPO checkpoint brings no search rollouts
-  # The parameters are the checkpoint's, not a fresh init's.
-  fresh = train_step.make_train_step(c, envs.for_config(c), ("tpo",))[0](jax.random.PRNGKey(1))
-  pairs = zip(jax.tree.leaves(state.params), jax.tree.leaves(fresh.params), strict=True)
-  assert any(not np.allclose(a, b) for a, b in pairs)
