@@ -396,9 +396,8 @@ def main(argv=None):
     roots = jax.jit(draw)(key_roots)
     continued = {}
     for phase in ("ppo", "tpo"):
-      if getattr(args, f"{phase}_iterations"):
-        n = getattr(args, f"{phase}_iterations")
-        continued.update(continued_means(c, env, state, roots, phase, n))
+      if iterations := getattr(args, f"{phase}_iterations"):
+        continued.update(continued_means(c, env, state, roots, phase, iterations))
     result = score(
       c,
       env,
