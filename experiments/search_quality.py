@@ -215,8 +215,9 @@ def score(
   lookahead_steps=(),
   continued=None,
 ) -> dict:
-  """`continued`: {name: [R, A]} further candidate actions scored as gain/<name> (the means of
-  the policy after more training, `continued_means`)."""
+  """The row's figures (the module docstring's list) for one config at `roots` [R]: `repeats`
+  searches per root, every root child and candidate target valued by `mc_values`. `continued`:
+  {name: [R, A]} further candidates scored as gain/<name> and step/<name> (`continued_means`)."""
   nets = train_step.make_networks(c, env)
   key_search, key_mc = jax.random.split(key)
   scale = normalizer.reward_scale(state.reward_stats) if c.normalize_rewards else 1.0
