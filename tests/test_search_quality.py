@@ -42,3 +42,30 @@ def test_continued_means_are_the_policy_after_that_many_iterations():
   np.testing.assert_array_equal(both["ppo_1"], one["ppo_1"])
   assert float(np.max(np.abs(both["ppo_1"] - before))) > 0
   assert float(np.max(np.abs(both["ppo_2"] - both["ppo_1"]))) > 0
+
+
+def test_search_actor_plays_what_training_and_evaluate_play():
+  """experiments/search_actor.py's actors: its mean actor is training's deterministic evaluation
+  (the guard checkpoint's logged eval/return is reproduced on the same episodes by evaluate's
+  policy actor, so the two loops agree), its sample actor is the policy's own draw, and the
+  search actor is the search evaluate plays; `vs_sample` is the paired difference."""
+  import search_actor
+
+  from tpo_jax import agent as agent_lib
+  from tpo_jax import rollout as rollout_lib
+
+  c, env, state = search_quality.load("pendulum", None, {})
+  nets = train_step.make_networks(c, env)
+  actors = search_actor.policy_actors(nets, state)
+  key = jax.random.PRNGKey(c.eval_seed)
+  mean, _, _ = search_actor.play(env, actors["mean"], key, 4)
+  agent = agent_lib.load_agent(os.path.join(search_quality.fixture.path("pendulum"), "checkpoints"))
+  ref = jax.jit(lambda k: rollout_lib.run_episodes(env, agent_lib.policy_actor(agent), k, 4)[0])
+  np.testing.assert_allclose(mean, ref(key), rtol=1e-5)
+  sample, _, _ = search_actor.play(env, actors["sample"], key, 4)
+  assert not np.allclose(sample, mean)  # sigma > 0: a draw is not the mean
+  act = search_actor.search_act(c, env, nets, state)
+  search, lengths, _ = search_actor.play(env, act, key, 4)
+  row = search_actor.summary(search, lengths, sample)
+  assert row["vs_sample"] == float(np.mean(search - sample))
+  assert row["length"] == env.episode_length  # pendulum never terminates
