@@ -1,8 +1,9 @@
 """Is the search a better actor than the policy it searches with? Whole episodes, one state.
 
-At one saved state (a branch ablation's cached PPO prefix, `--prefix SPEC --seed_index I`, or a
-single-seed run's checkpoint) this plays the same N fresh episodes with each actor and reports
-their returns:
+At one saved state (a branch ablation's cached PPO prefix, `--prefix SPEC --seed_index I`; a
+saved run, `--checkpoint PATH --seed_index I`, any seed of a vmapped run; with neither, the
+task's guard checkpoint) this plays the same N fresh episodes with each actor and reports their
+returns:
 
   mean      the policy's mean (training's deterministic evaluation, `eval/return`);
   sample    the policy's own draw mu + sigma * eps (PPO's training actor: `train/return`);
@@ -38,7 +39,9 @@ sys.path.insert(0, HERE)
 
 import search_quality  # noqa: E402
 
-from tpo_jax import normalizer, train_step  # noqa: E402
+from tpo_jax import agent as agent_lib  # noqa: E402
+from tpo_jax import config as config_lib  # noqa: E402
+from tpo_jax import envs, normalizer, train_step  # noqa: E402
 from tpo_jax import rollout as rollout_lib  # noqa: E402
 from tpo_jax import search as search_lib  # noqa: E402
 
@@ -96,15 +99,43 @@ def summary(returns: np.ndarray, lengths: np.ndarray, base: np.ndarray | None) -
   return out
 
 
+def table(path: str) -> str:
+  """The markdown table of a jsonl of these rows: per state, each actor's mean return (SE) and
+  episode length, and its paired difference from the same episodes' `sample` row (SE)."""
+  with open(path) as f:
+    rows = [json.loads(line) for line in f if line.strip()]
+  place = lambda r: (r["prefix"] or r["checkpoint"], r["seed_index"], r["seed"], r["episodes"])
+  samples = {place(r): np.asarray(r["returns"]) for r in rows if r["actor"] == "sample"}
+  lines = [
+    "| state | actor | return (SE) | length | minus a policy draw's (SE) |",
+    "|---|---|---|---|---|",
+  ]
+  for r in rows:
+    where = f"{r['prefix'] or r['checkpoint']} / {r['seed_index']}"
+    cell = "–"
+    if r["actor"] != "sample" and place(r) in samples:
+      diff = np.asarray(r["returns"]) - samples[place(r)]
+      cell = f"{diff.mean():+.0f} ({diff.std(ddof=1) / np.sqrt(len(diff)):.0f})"
+    lines.append(
+      f"| {where} | {r['actor']} | {r['return']:.0f} ({r['return_se']:.0f}) | {r['length']:.0f}"
+      f" | {cell} |"
+    )
+  return "\n".join(lines)
+
+
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
   p.add_argument("--task", default="hopper", help="the task, without --prefix / --checkpoint")
   source = p.add_mutually_exclusive_group()
-  source.add_argument("--checkpoint", default=None, help="a single-seed run's checkpoints folder")
+  source.add_argument(
+    "--checkpoint", default=None, help="a run, checkpoints or step folder (seed --seed_index)"
+  )
   source.add_argument(
     "--prefix", default=None, help="a branch ablation spec whose cached PPO prefix is read"
   )
-  p.add_argument("--seed_index", type=int, default=0, help="with --prefix: which vmapped seed")
+  p.add_argument(
+    "--seed_index", type=int, default=0, help="which vmapped seed of the prefix or checkpoint"
+  )
   p.add_argument("--configs", nargs="*", default=["default"], help="search actors: k=v,k=v")
   p.add_argument(
     "--no_policy", action="store_true", help="skip the mean and sample actors (already measured)"
@@ -112,12 +143,22 @@ def main(argv=None):
   p.add_argument("--episodes", type=int, default=16)
   p.add_argument("--seed", type=int, default=0, help="PRNG seed of the episodes")
   p.add_argument("--out", default=None, help="append one JSON line per actor")
+  p.add_argument("--table", default=None, help="print the markdown table of this jsonl and stop")
   args = p.parse_args(argv)
+  if args.table:
+    print(table(args.table))
+    return
 
   def load(overrides):
     if args.prefix:
       return search_quality.load_prefix(args.prefix, args.seed_index, overrides)
-    return search_quality.load(args.task, args.checkpoint, overrides)
+    if args.checkpoint is None:
+      return search_quality.load(args.task, None, overrides)  # the task's guard checkpoint
+    # A saved agent (any seed of a vmapped run) has the fields the actors read: params,
+    # obs_stats, reward_stats.
+    agent = agent_lib.load_agent(args.checkpoint, seed_index=args.seed_index)
+    c = config_lib.with_overrides(agent.config, {"num_seeds": 1, **overrides})
+    return c, envs.for_config(c), agent
 
   key = jax.random.PRNGKey(args.seed)
   c, env, state = load({})
@@ -128,7 +169,7 @@ def main(argv=None):
     row = {
       "task": cfg.env,
       "prefix": args.prefix and os.path.basename(args.prefix),
-      "seed_index": args.seed_index if args.prefix else None,
+      "seed_index": args.seed_index if args.prefix or args.checkpoint else None,
       "checkpoint": args.checkpoint,
       "actor": name,
       "search": dataclasses.asdict(cfg.search) if is_search else None,

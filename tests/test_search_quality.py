@@ -69,3 +69,23 @@ def test_search_actor_plays_what_training_and_evaluate_play():
   row = search_actor.summary(search, lengths, sample)
   assert row["vs_sample"] == float(np.mean(search - sample))
   assert row["length"] == env.episode_length  # pendulum never terminates
+
+
+def test_search_actor_reads_a_checkpoint_as_the_guard_state(tmp_path):
+  """`--checkpoint` (any run's seed, through agent.load_agent) plays what the guard's TrainState
+  plays, actor by actor, on the same episodes; `--table` pairs each actor with the draws."""
+  import json
+
+  import search_actor
+
+  guard = os.path.join(search_quality.fixture.path("pendulum"), "checkpoints")
+  out_a, out_b = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
+  search_actor.main(["--task", "pendulum", "--episodes", "3", "--out", str(out_a)])
+  search_actor.main(["--checkpoint", guard, "--episodes", "3", "--out", str(out_b)])
+  rows_a = [json.loads(line) for line in out_a.read_text().splitlines()]
+  rows_b = [json.loads(line) for line in out_b.read_text().splitlines()]
+  assert [r["actor"] for r in rows_a] == ["mean", "sample", "default"]
+  for a, b in zip(rows_a, rows_b, strict=True):
+    np.testing.assert_allclose(a["returns"], b["returns"], atol=0.1)
+  table = search_actor.table(str(out_a))
+  assert f"{rows_a[2]['vs_sample']:+.0f}" in table and table.count("\n") == 4
