@@ -107,8 +107,8 @@ def table(path: str) -> str:
   place = lambda r: (r["prefix"] or r["checkpoint"], r["seed_index"], r["seed"], r["episodes"])
   samples = {place(r): np.asarray(r["returns"]) for r in rows if r["actor"] == "sample"}
   lines = [
-    "| state | actor | return (SE) | length | minus a policy draw's (SE) |",
-    "|---|---|---|---|---|",
+    "| state | episodes | actor | return (SE) | length | minus a policy draw's (SE) |",
+    "|---|---|---|---|---|---|",
   ]
   for r in rows:
     where = f"{r['prefix'] or r['checkpoint']} / {r['seed_index']}"
@@ -117,7 +117,8 @@ def table(path: str) -> str:
       diff = np.asarray(r["returns"]) - samples[place(r)]
       cell = f"{diff.mean():+.0f} ({diff.std(ddof=1) / np.sqrt(len(diff)):.0f})"
     lines.append(
-      f"| {where} | {r['actor']} | {r['return']:.0f} ({r['return_se']:.0f}) | {r['length']:.0f}"
+      f"| {where} | {r['episodes']} | {r['actor']} | {r['return']:.0f} ({r['return_se']:.0f})"
+      f" | {r['length']:.0f}"
       f" | {cell} |"
     )
   return "\n".join(lines)
