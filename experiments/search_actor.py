@@ -41,37 +41,25 @@ import search_quality  # noqa: E402
 
 from tpo_jax import agent as agent_lib  # noqa: E402
 from tpo_jax import config as config_lib  # noqa: E402
-from tpo_jax import envs, normalizer, train_step  # noqa: E402
+from tpo_jax import envs, train_step  # noqa: E402
 from tpo_jax import rollout as rollout_lib  # noqa: E402
-from tpo_jax import search as search_lib  # noqa: E402
 
 
-def policy_actors(nets, state) -> dict:
-  """The policy's two actors, act(key, env_state [B]) -> action [B, A]."""
-
-  def dist(obs):
-    return nets.policy(state.params, normalizer.normalize(state.obs_stats, obs))
-
-  def mean(key, env_state):
-    del key
-    return dist(env_state.obs)[0]
-
-  def sample(key, env_state):
-    mu, sigma = dist(env_state.obs)
-    return mu + sigma * jax.random.normal(key, mu.shape)
-
-  return {"mean": mean, "sample": sample}
+def as_agent(c, env, state, where: str) -> agent_lib.Agent:
+  """A prefix's or guard's TrainState as the Agent that agent.py's actors play."""
+  nets = train_step.make_networks(c, env)
+  fields = (state.params, state.obs_stats, state.reward_stats)
+  return agent_lib.Agent(c, nets, *fields, meta={}, checkpoint=where, step=0)
 
 
-def search_act(c, env, nets, state):
-  """The search as an actor, with rewards at the state's running scale (as in training)."""
-  search_fn = search_lib.make_search_fn(env, nets, c.search)
-  scale = normalizer.reward_scale(state.reward_stats) if c.normalize_rewards else 1.0
-
-  def act(key, env_state):
-    return search_fn(state.params, state.obs_stats, env_state, key, scale).action
-
-  return act
+def policy_actors(agent: agent_lib.Agent) -> dict:
+  """The policy's two actors, act(key, env_state [B]) -> action [B, A]: its mean
+  (`agent.policy_actor`) and its own draw (`agent.make_policy`, not deterministic)."""
+  draw = agent_lib.make_policy(agent, deterministic=False)
+  return {
+    "mean": agent_lib.policy_actor(agent),
+    "sample": lambda key, env_state: draw(env_state.obs, key),
+  }
 
 
 def play(env, act, key, episodes: int) -> tuple[np.ndarray, np.ndarray, float]:
@@ -150,20 +138,19 @@ def main(argv=None):
     print(table(args.table))
     return
 
-  def load(overrides):
-    if args.prefix:
-      return search_quality.load_prefix(args.prefix, args.seed_index, overrides)
-    if args.checkpoint is None:
-      return search_quality.load(args.task, None, overrides)  # the task's guard checkpoint
-    # A saved agent (any seed of a vmapped run) has the fields the actors read: params,
-    # obs_stats, reward_stats.
+  if args.prefix:
+    c, env, state = search_quality.load_prefix(args.prefix, args.seed_index, {})
+    agent = as_agent(c, env, state, args.prefix)
+  elif args.checkpoint is None:
+    c, env, state = search_quality.load(args.task, None, {})  # the task's guard checkpoint
+    agent = as_agent(c, env, state, "guard")
+  else:
     agent = agent_lib.load_agent(args.checkpoint, seed_index=args.seed_index)
-    c = config_lib.with_overrides(agent.config, {"num_seeds": 1, **overrides})
-    return c, envs.for_config(c), agent
-
+    agent = dataclasses.replace(
+      agent, config=config_lib.with_overrides(agent.config, {"num_seeds": 1})
+    )
+    env = envs.for_config(agent.config)
   key = jax.random.PRNGKey(args.seed)
-  c, env, state = load({})
-  nets = train_step.make_networks(c, env)
   base = None
 
   def report(name, cfg, returns, lengths, seconds, is_search):
@@ -188,16 +175,16 @@ def main(argv=None):
         f.write(json.dumps(row) + "\n")
 
   if not args.no_policy:
-    actors = policy_actors(nets, state)
-    results = {name: play(env, act, key, args.episodes) for name, act in actors.items()}
+    results = {
+      name: play(env, act, key, args.episodes) for name, act in policy_actors(agent).items()
+    }
     base = results["sample"][0]
     for name, result in results.items():
-      report(name, c, *result, is_search=False)
+      report(name, agent.config, *result, is_search=False)
   for text in args.configs:
-    c_search, env_search, state_search = load(search_quality.parse_overrides(text))
-    nets_search = train_step.make_networks(c_search, env_search)
-    act = search_act(c_search, env_search, nets_search, state_search)
-    report(text, c_search, *play(env_search, act, key, args.episodes), is_search=True)
+    c = config_lib.with_overrides(agent.config, search_quality.parse_overrides(text))
+    act = agent_lib.search_actor(agent, env, c.search)
+    report(text, c, *play(env, act, key, args.episodes), is_search=True)
 
 
 if __name__ == "__main__":

@@ -46,25 +46,23 @@ def test_continued_means_are_the_policy_after_that_many_iterations():
 
 def test_search_actor_plays_what_training_and_evaluate_play():
   """experiments/search_actor.py's actors: its mean actor is training's deterministic evaluation
-  (the guard checkpoint's logged eval/return is reproduced on the same episodes by evaluate's
-  policy actor, so the two loops agree), its sample actor is the policy's own draw, and the
-  search actor is the search evaluate plays; `vs_sample` is the paired difference."""
+  (the same returns as evaluate's policy actor on the saved agent), its sample actor is the
+  policy's own draw, and `vs_sample` is the search's paired difference from it."""
   import search_actor
 
   from tpo_jax import agent as agent_lib
-  from tpo_jax import rollout as rollout_lib
 
   c, env, state = search_quality.load("pendulum", None, {})
-  nets = train_step.make_networks(c, env)
-  actors = search_actor.policy_actors(nets, state)
+  agent = search_actor.as_agent(c, env, state, "guard")
+  actors = search_actor.policy_actors(agent)
   key = jax.random.PRNGKey(c.eval_seed)
   mean, _, _ = search_actor.play(env, actors["mean"], key, 4)
-  agent = agent_lib.load_agent(os.path.join(search_quality.fixture.path("pendulum"), "checkpoints"))
-  ref = jax.jit(lambda k: rollout_lib.run_episodes(env, agent_lib.policy_actor(agent), k, 4)[0])
-  np.testing.assert_allclose(mean, ref(key), rtol=1e-5)
+  saved = agent_lib.load_agent(os.path.join(search_quality.fixture.path("pendulum"), "checkpoints"))
+  ref, _, _ = search_actor.play(env, agent_lib.policy_actor(saved), key, 4)
+  np.testing.assert_allclose(mean, ref, rtol=1e-5)
   sample, _, _ = search_actor.play(env, actors["sample"], key, 4)
   assert not np.allclose(sample, mean)  # sigma > 0: a draw is not the mean
-  act = search_actor.search_act(c, env, nets, state)
+  act = agent_lib.search_actor(agent, env, c.search)
   search, lengths, _ = search_actor.play(env, act, key, 4)
   row = search_actor.summary(search, lengths, sample)
   assert row["vs_sample"] == float(np.mean(search - sample))
