@@ -71,6 +71,13 @@ def play(env, act, key, episodes: int) -> tuple[np.ndarray, np.ndarray, float]:
   return np.asarray(total), np.asarray(length), time.time() - start
 
 
+def paired(returns, base) -> tuple[float, float]:
+  """(mean, SE) of the per-episode differences `returns - base` (the same episodes)."""
+  diff = np.asarray(returns) - np.asarray(base)
+  n = len(diff)
+  return float(diff.mean()), float(diff.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0
+
+
 def summary(returns: np.ndarray, lengths: np.ndarray, base: np.ndarray | None) -> dict:
   """Mean return and its SE, mean length; with `base`, the paired difference from it."""
   n = len(returns)
@@ -81,9 +88,7 @@ def summary(returns: np.ndarray, lengths: np.ndarray, base: np.ndarray | None) -
     "returns": [round(float(r), 1) for r in returns],
   }
   if base is not None:
-    diff = returns - base
-    out["vs_sample"] = float(diff.mean())
-    out["vs_sample_se"] = float(diff.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0
+    out["vs_sample"], out["vs_sample_se"] = paired(returns, base)
   return out
 
 
@@ -102,8 +107,7 @@ def table(path: str) -> str:
     where = f"{r['prefix'] or r['checkpoint']} / {r['seed_index']}"
     cell = "–"
     if r["actor"] != "sample" and place(r) in samples:
-      diff = np.asarray(r["returns"]) - samples[place(r)]
-      cell = f"{diff.mean():+.0f} ({diff.std(ddof=1) / np.sqrt(len(diff)):.0f})"
+      cell = "{:+.0f} ({:.0f})".format(*paired(r["returns"], samples[place(r)]))
     lines.append(
       f"| {where} | {r['episodes']} | {r['actor']} | {r['return']:.0f} ({r['return_se']:.0f})"
       f" | {r['length']:.0f}"
@@ -163,6 +167,8 @@ def main(argv=None):
       "search": dataclasses.asdict(cfg.search) if is_search else None,
       "episodes": args.episodes,
       "seed": args.seed,
+      "device": jax.devices()[0].device_kind,
+      "date": time.strftime("%Y-%m-%d", time.gmtime()),
       **summary(returns, lengths, None if name == "sample" else base),
       "seconds": round(seconds, 1),
     }
