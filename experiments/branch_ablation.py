@@ -18,7 +18,9 @@ this many iterations, for curves), `keys` (more logged metrics). Run with `--onl
 only these branches (two processes on two cores; rows go to `<spec>.<a,b>.jsonl`; `--only
 switch` runs the prefix alone), and with `--table` to rebuild the table from every jsonl of the
 spec. The PPO prefix is saved under .cache/prefix/ and read back by any spec that shares its env,
-seeds, base settings, key and switch.
+seeds, base settings, key and switch. With `--resume` each branch also saves its state every 5
+iterations under .cache/branch/ and a later run with `--resume` continues it from there, bit for
+bit, appending to the rows already written (for branches longer than one process may run).
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from tpo_jax import config as config_lib
 # Saved PPO prefixes (ignored by git): a spec's branches may run in several processes, or later.
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CACHE = os.path.join(ROOT, ".cache", "prefix")
+BRANCHES = os.path.join(ROOT, ".cache", "branch")
 KEYS = (
   "train/return",
   "tpo/policy_std",
@@ -74,7 +77,19 @@ def _program(env_name, seeds, overrides, phases, spec):
   return c, init_fn, step, jax.jit(jax.vmap(evaluate))
 
 
-def run(spec: dict, out: str, only: list[str] | None = None) -> None:
+def _dump(path: str, obj) -> None:
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  with open(path + ".tmp", "wb") as f:
+    pickle.dump(jax.device_get(obj), f)
+  os.replace(path + ".tmp", path)
+
+
+def run(spec: dict, out: str, only: list[str] | None = None, resume: str | None = None) -> None:
+  """Runs the prefix and the branches, appending rows to `out`.
+
+  resume: a path prefix; each branch's (state, next iteration) is saved at `<resume>.<branch>.pkl`
+    at every fifth iteration's row and read back, if there, before the branch starts.
+  """
   env_name, seeds, base = spec["env"], spec["seeds"], spec.get("base", {})
   switch, total = spec["switch"], spec["total"]
   keys_logged = KEYS + tuple(spec.get("keys", ()))
@@ -107,10 +122,7 @@ def run(spec: dict, out: str, only: list[str] | None = None) -> None:
       state, metrics = step(state, jnp.asarray(False))
       if it % 5 == 4:
         log("switch", it, metrics)
-    os.makedirs(CACHE, exist_ok=True)
-    with open(cache + ".tmp", "wb") as f:
-      pickle.dump(jax.device_get((state, metrics)), f)
-    os.replace(cache + ".tmp", cache)
+    _dump(cache, (state, metrics))
     print(f"PPO prefix: {switch} iterations in {time.time() - start:.0f} s", flush=True)
   log("switch", switch - 1, metrics, evaluate(state))
   prefix = state
@@ -123,8 +135,13 @@ def run(spec: dict, out: str, only: list[str] | None = None) -> None:
     phases = ("ppo",) if overrides.get("_ppo") else ("tpo",)
     overrides = {k: v for k, v in overrides.items() if not k.startswith("_")}
     _, _, step, evaluate = _program(env_name, seeds, {**base, **overrides}, phases, spec)
-    state, flag = prefix, jnp.asarray(phases == ("tpo",))
-    for it in range(switch, total):
+    state, flag, first = prefix, jnp.asarray(phases == ("tpo",)), switch
+    saved = f"{resume}.{name}.pkl" if resume else None
+    if saved and os.path.exists(saved):
+      with open(saved, "rb") as f:
+        state, first = pickle.load(f)
+      print(f"{name}: resumed at iteration {first} from {saved}", flush=True)
+    for it in range(first, total):
       state, metrics = step(state, flag)
       if it == total - 1:
         break
@@ -132,6 +149,8 @@ def run(spec: dict, out: str, only: list[str] | None = None) -> None:
         log(name, it, metrics, {f"{k}_at": v for k, v in evaluate(state).items()})
       elif it % 5 == 4:
         log(name, it, metrics)
+      if saved and it % 5 == 4:
+        _dump(saved, (state, it + 1))  # after its row, so a resumed branch writes none twice
     ev = evaluate(state)
     log(name, total - 1, metrics, ev)
     print(
@@ -197,10 +216,13 @@ def main() -> None:
     spec = json.load(f)
   stem = os.path.splitext(path)[0]
   out = f"{stem}.{','.join(only)}.jsonl" if only else f"{stem}.jsonl"
+  resume = None
+  if "--resume" in sys.argv:
+    resume = os.path.join(BRANCHES, os.path.basename(stem))
   if "--table" not in sys.argv:
-    if os.path.exists(out):
+    if os.path.exists(out) and resume is None:
       os.remove(out)
-    run(spec, out, only)
+    run(spec, out, only, resume)
   rows, seen = [], set()
   pattern = glob.escape(stem)
   for name in sorted(glob.glob(f"{pattern}.jsonl") + glob.glob(f"{pattern}.*.jsonl")):
