@@ -84,11 +84,21 @@ def _dump(path: str, obj) -> None:
   os.replace(path + ".tmp", path)
 
 
+def _restore(path: str, settings: str, total: int):
+  """A branch's saved (state, next iteration), checked against the branch it is to continue."""
+  with open(path, "rb") as f:
+    state, first, was = pickle.load(f)
+  if was != settings or first >= total:
+    sys.exit(f"{path}: saved with other settings or past iteration {total}; remove it to restart")
+  return state, first
+
+
 def run(spec: dict, out: str, only: list[str] | None = None, resume: str | None = None) -> None:
   """Runs the prefix and the branches, appending rows to `out`.
 
-  resume: a path prefix; each branch's (state, next iteration) is saved at `<resume>.<branch>.pkl`
-    at every fifth iteration's row and read back, if there, before the branch starts.
+  resume: a path prefix; each branch's (state, next iteration, settings) is saved at
+    `<resume>.<branch>.pkl` at every fifth iteration's row and read back, if there, before the
+    branch starts; a saved state of other settings, or one past the spec's end, is an error.
   """
   env_name, seeds, base = spec["env"], spec["seeds"], spec.get("base", {})
   switch, total = spec["switch"], spec["total"]
@@ -137,9 +147,9 @@ def run(spec: dict, out: str, only: list[str] | None = None, resume: str | None 
     _, _, step, evaluate = _program(env_name, seeds, {**base, **overrides}, phases, spec)
     state, flag, first = prefix, jnp.asarray(phases == ("tpo",)), switch
     saved = f"{resume}.{name}.pkl" if resume else None
+    settings = json.dumps([ident, overrides, phases], sort_keys=True)
     if saved and os.path.exists(saved):
-      with open(saved, "rb") as f:
-        state, first = pickle.load(f)
+      state, first = _restore(saved, settings, total)
       print(f"{name}: resumed at iteration {first} from {saved}", flush=True)
     for it in range(first, total):
       state, metrics = step(state, flag)
@@ -150,7 +160,8 @@ def run(spec: dict, out: str, only: list[str] | None = None, resume: str | None 
       elif it % 5 == 4:
         log(name, it, metrics)
       if saved and it % 5 == 4:
-        _dump(saved, (state, it + 1))  # after its row, so a resumed branch writes none twice
+        # After its row, so a resumed branch writes none twice.
+        _dump(saved, (state, it + 1, settings))
     ev = evaluate(state)
     log(name, total - 1, metrics, ev)
     print(

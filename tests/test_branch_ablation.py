@@ -1,12 +1,13 @@
 """experiments/branch_ablation.py, the one-factor screens from a shared PPO prefix: a branch cut
 off and resumed (`--resume`, for branches longer than one device call) ends where the same branch
-run in one go ends, and writes each of its rows once."""
+run in one go ends, writes each of its rows once, and is not continued under other settings."""
 
 import json
 import os
 import sys
 
 import numpy as np
+import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
 import branch_ablation  # noqa: E402
@@ -55,3 +56,7 @@ def test_a_resumed_branch_ends_where_one_run_ends(tmp_path, monkeypatch):
   # Iteration 4's row was written before the cut and not again by the resumed run.
   its = [r["it"] for r in _rows(cut) if r["branch"] == "default"]
   assert its.count(4) == 1
+  # A saved state is not continued under other settings.
+  other = {**SPEC, "branches": {"default": {"c_puct": 1.0}}}
+  with pytest.raises(SystemExit, match="other settings"):
+    branch_ablation.run(other, str(tmp_path / "other.jsonl"), resume=state)
