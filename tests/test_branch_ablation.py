@@ -4,6 +4,7 @@ run in one go ends, writes each of its rows once, and is not continued under oth
 
 import json
 import os
+import pickle
 import sys
 
 import numpy as np
@@ -41,22 +42,24 @@ def _rows(path):
 
 def test_a_resumed_branch_ends_where_one_run_ends(tmp_path, monkeypatch):
   monkeypatch.setattr(branch_ablation, "CACHE", str(tmp_path / "prefix"))
+  state = str(tmp_path / "branch" / "resume")
+  # One run to iteration 7, which saves the branch's state after iteration 4's row ...
   whole = tmp_path / "whole.jsonl"
-  branch_ablation.run(SPEC, str(whole))
-  # Cut off: the same branch to iteration 6 (its state saved after iteration 4's row) ...
-  cut, state = tmp_path / "cut.jsonl", str(tmp_path / "branch" / "resume")
-  branch_ablation.run({**SPEC, "total": 6}, str(cut), resume=state)
-  assert os.path.exists(state + ".default.pkl")
-  # ... then continued to iteration 7 from that state.
-  branch_ablation.run(SPEC, str(cut), resume=state)
+  branch_ablation.run(SPEC, str(whole), resume=state)
+  with open(state + ".default.pkl", "rb") as f:
+    _, first, settings = pickle.load(f)
+  assert first == 5
+  # ... and a second one continued from that state: iterations 5 and 6 again, the same end.
+  again = tmp_path / "again.jsonl"
+  branch_ablation.run(SPEC, str(again), resume=state)
   final = lambda rows: next(r for r in rows if r["branch"] == "default" and r["it"] == 6)
-  one, resumed = final(_rows(whole)), final(_rows(cut))
+  one, resumed = final(_rows(whole)), final(_rows(again))
   np.testing.assert_array_equal(one["eval"], resumed["eval"])
   np.testing.assert_array_equal(one["train/return"], resumed["train/return"])
-  # Iteration 4's row was written before the cut and not again by the resumed run.
-  its = [r["it"] for r in _rows(cut) if r["branch"] == "default"]
-  assert its.count(4) == 1
-  # A saved state is not continued under other settings.
-  other = {**SPEC, "branches": {"default": {"c_puct": 1.0}}}
+  # The resumed run writes no row of the iterations before its state (iteration 4's).
+  assert [r["it"] for r in _rows(again) if r["branch"] == "default"] == [6]
+  # A saved state is not continued under other settings, nor past the spec's end.
   with pytest.raises(SystemExit, match="other settings"):
-    branch_ablation.run(other, str(tmp_path / "other.jsonl"), resume=state)
+    branch_ablation._restore(state + ".default.pkl", settings.replace("tpo", "ppo"), 7)
+  with pytest.raises(SystemExit, match="past iteration 5"):
+    branch_ablation._restore(state + ".default.pkl", settings, 5)
