@@ -19,8 +19,9 @@ only these branches (two processes on two cores; rows go to `<spec>.<a,b>.jsonl`
 switch` runs the prefix alone), and with `--table` to rebuild the table from every jsonl of the
 spec. The PPO prefix is saved under .cache/prefix/ and read back by any spec that shares its env,
 seeds, base settings, key and switch. With `--resume` each branch also saves its state every 5
-iterations under .cache/branch/ and a later run with `--resume` continues it from there, bit for
-bit, appending to the rows already written (for branches longer than one process may run).
+iterations and at its end under .cache/branch/, and a later run with `--resume` continues it from
+there, bit for bit, appending to the rows already written (for branches longer than one process
+may run); a finished branch is skipped, or continued if the spec's `total` grew.
 """
 
 from __future__ import annotations
@@ -84,12 +85,35 @@ def _dump(path: str, obj) -> None:
   os.replace(path + ".tmp", path)
 
 
-def _restore(path: str, settings: str, total: int):
-  """A branch's saved (state, next iteration), checked against the branch it is to continue."""
+def _prefix(ident: str, switch: int, step, state, log):
+  """The PPO prefix's (state, metrics): read from the cache, or run and saved there."""
+  cache = os.path.join(CACHE, hashlib.sha256(ident.encode()).hexdigest()[:16] + ".pkl")
+  if os.path.exists(cache):
+    with open(cache, "rb") as f:
+      state, metrics = pickle.load(f)
+    print(f"PPO prefix: read from {cache}", flush=True)
+    return state, metrics
+  start = time.time()
+  for it in range(switch):
+    state, metrics = step(state, jnp.asarray(False))
+    if it % 5 == 4:
+      log("switch", it, metrics)
+  _dump(cache, (state, metrics))
+  print(f"PPO prefix: {switch} iterations in {time.time() - start:.0f} s", flush=True)
+  return state, metrics
+
+
+def _restore(path: str | None, settings: str, prefix, switch: int, total: int):
+  """Where a branch starts: (state, next iteration), the prefix's or the one saved at `path`,
+  checked against the branch it is to continue (next iteration `total`: it has finished)."""
+  if path is None or not os.path.exists(path):
+    return prefix, switch
   with open(path, "rb") as f:
     state, first, was = pickle.load(f)
-  if was != settings or first >= total:
+  if was != settings or first > total:
     sys.exit(f"{path}: saved with other settings or past iteration {total}; remove it to restart")
+  done = " (finished)" if first == total else ", resumed"
+  print(f"{path}: saved at iteration {first}{done}", flush=True)
   return state, first
 
 
@@ -97,8 +121,9 @@ def run(spec: dict, out: str, only: list[str] | None = None, resume: str | None 
   """Runs the prefix and the branches, appending rows to `out`.
 
   resume: a path prefix; each branch's (state, next iteration, settings) is saved at
-    `<resume>.<branch>.pkl` at every fifth iteration's row and read back, if there, before the
-    branch starts; a saved state of other settings, or one past the spec's end, is an error.
+    `<resume>.<branch>.pkl` at every fifth iteration's row and at the branch's end, and read back,
+    if there, before the branch starts; a saved state of other settings, or one past the spec's
+    end, is an error.
   """
   env_name, seeds, base = spec["env"], spec["seeds"], spec.get("base", {})
   switch, total = spec["switch"], spec["total"]
@@ -119,21 +144,9 @@ def run(spec: dict, out: str, only: list[str] | None = None, resume: str | None 
   _, init_fn, step, evaluate = _program(env_name, seeds, base, ("ppo",), spec)
   keys = jax.random.split(jax.random.PRNGKey(spec.get("key", 0)), seeds)
   state = jax.jit(jax.vmap(init_fn))(keys)
-  start = time.time()
   # The prefix depends on these alone; specs (and processes) that share them share one PPO run.
   ident = json.dumps([env_name, seeds, base, spec.get("key", 0), switch], sort_keys=True)
-  cache = os.path.join(CACHE, hashlib.sha256(ident.encode()).hexdigest()[:16] + ".pkl")
-  if os.path.exists(cache):
-    with open(cache, "rb") as f:
-      state, metrics = pickle.load(f)
-    print(f"PPO prefix: read from {cache}", flush=True)
-  else:
-    for it in range(switch):
-      state, metrics = step(state, jnp.asarray(False))
-      if it % 5 == 4:
-        log("switch", it, metrics)
-    _dump(cache, (state, metrics))
-    print(f"PPO prefix: {switch} iterations in {time.time() - start:.0f} s", flush=True)
+  state, metrics = _prefix(ident, switch, step, state, log)
   log("switch", switch - 1, metrics, evaluate(state))
   prefix = state
   if only == ["switch"]:
@@ -145,12 +158,12 @@ def run(spec: dict, out: str, only: list[str] | None = None, resume: str | None 
     phases = ("ppo",) if overrides.get("_ppo") else ("tpo",)
     overrides = {k: v for k, v in overrides.items() if not k.startswith("_")}
     _, _, step, evaluate = _program(env_name, seeds, {**base, **overrides}, phases, spec)
-    state, flag, first = prefix, jnp.asarray(phases == ("tpo",)), switch
     saved = f"{resume}.{name}.pkl" if resume else None
     settings = json.dumps([ident, overrides, phases], sort_keys=True)
-    if saved and os.path.exists(saved):
-      state, first = _restore(saved, settings, total)
-      print(f"{name}: resumed at iteration {first} from {saved}", flush=True)
+    state, first = _restore(saved, settings, prefix, switch, total)
+    if first == total:
+      continue  # finished
+    flag = jnp.asarray(phases == ("tpo",))
     for it in range(first, total):
       state, metrics = step(state, flag)
       if it == total - 1:
@@ -164,6 +177,8 @@ def run(spec: dict, out: str, only: list[str] | None = None, resume: str | None 
         _dump(saved, (state, it + 1, settings))
     ev = evaluate(state)
     log(name, total - 1, metrics, ev)
+    if saved:
+      _dump(saved, (state, total, settings))
     print(
       f"{name}: {time.time() - start:.0f} s, train/return "
       f"{np.round(np.asarray(metrics['train/return']), 1)}, eval "

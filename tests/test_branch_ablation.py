@@ -42,24 +42,30 @@ def _rows(path):
 
 def test_a_resumed_branch_ends_where_one_run_ends(tmp_path, monkeypatch):
   monkeypatch.setattr(branch_ablation, "CACHE", str(tmp_path / "prefix"))
-  state = str(tmp_path / "branch" / "resume")
-  # One run to iteration 7, which saves the branch's state after iteration 4's row ...
   whole = tmp_path / "whole.jsonl"
-  branch_ablation.run(SPEC, str(whole), resume=state)
+  branch_ablation.run(SPEC, str(whole))
+  # Cut off: the same branch to iteration 6, its state saved after iteration 4's row and at its
+  # end ...
+  state = str(tmp_path / "branch" / "resume")
+  cut = tmp_path / "cut.jsonl"
+  branch_ablation.run({**SPEC, "total": 6}, str(cut), resume=state)
   with open(state + ".default.pkl", "rb") as f:
     _, first, settings = pickle.load(f)
-  assert first == 5
-  # ... and a second one continued from that state: iterations 5 and 6 again, the same end.
+  assert first == 6
+  # ... then continued to iteration 7 from that state: the end of the run made in one go.
   again = tmp_path / "again.jsonl"
   branch_ablation.run(SPEC, str(again), resume=state)
   final = lambda rows: next(r for r in rows if r["branch"] == "default" and r["it"] == 6)
   one, resumed = final(_rows(whole)), final(_rows(again))
   np.testing.assert_array_equal(one["eval"], resumed["eval"])
   np.testing.assert_array_equal(one["train/return"], resumed["train/return"])
-  # The resumed run writes no row of the iterations before its state (iteration 4's).
+  # The resumed run writes no row of the iterations before its state, and its end is saved.
   assert [r["it"] for r in _rows(again) if r["branch"] == "default"] == [6]
+  assert [r["it"] for r in _rows(cut) if r["branch"] == "default"] == [4, 5]
+  with open(state + ".default.pkl", "rb") as f:
+    assert pickle.load(f)[1] == 7
   # A saved state is not continued under other settings, nor past the spec's end.
   with pytest.raises(SystemExit, match="other settings"):
-    branch_ablation._restore(state + ".default.pkl", settings.replace("tpo", "ppo"), 7)
-  with pytest.raises(SystemExit, match="past iteration 5"):
-    branch_ablation._restore(state + ".default.pkl", settings, 5)
+    branch_ablation._restore(state + ".default.pkl", settings.replace("tpo", "ppo"), None, 2, 7)
+  with pytest.raises(SystemExit, match="past iteration 6"):
+    branch_ablation._restore(state + ".default.pkl", settings, None, 2, 6)
