@@ -85,15 +85,15 @@ def _dump(path: str, obj) -> None:
   os.replace(path + ".tmp", path)
 
 
-def _prefix(ident: str, switch: int, step, state, log):
-  """The PPO prefix's (state, metrics): read from the cache, or run and saved there."""
+def _prefix(ident: str, switch: int, init, step, log):
+  """The PPO prefix's (state, metrics): read from the cache, or run from `init()` and saved."""
   cache = os.path.join(CACHE, hashlib.sha256(ident.encode()).hexdigest()[:16] + ".pkl")
   if os.path.exists(cache):
     with open(cache, "rb") as f:
       state, metrics = pickle.load(f)
     print(f"PPO prefix: read from {cache}", flush=True)
     return state, metrics
-  start = time.time()
+  start, state = time.time(), init()
   for it in range(switch):
     state, metrics = step(state, jnp.asarray(False))
     if it % 5 == 4:
@@ -143,10 +143,10 @@ def run(spec: dict, out: str, only: list[str] | None = None, resume: str | None 
 
   _, init_fn, step, evaluate = _program(env_name, seeds, base, ("ppo",), spec)
   keys = jax.random.split(jax.random.PRNGKey(spec.get("key", 0)), seeds)
-  state = jax.jit(jax.vmap(init_fn))(keys)
+  init = lambda: jax.jit(jax.vmap(init_fn))(keys)  # not needed where the prefix is cached
   # The prefix depends on these alone; specs (and processes) that share them share one PPO run.
   ident = json.dumps([env_name, seeds, base, spec.get("key", 0), switch], sort_keys=True)
-  state, metrics = _prefix(ident, switch, step, state, log)
+  state, metrics = _prefix(ident, switch, init, step, log)
   log("switch", switch - 1, metrics, evaluate(state))
   prefix = state
   if only == ["switch"]:
