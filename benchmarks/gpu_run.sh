@@ -35,5 +35,5 @@ fi
 timeout -s INT -k 120 "$wall" $PY -m tpo_jax.train --name "$name" --run_dir "$RUNS" --no-progress "$@"
 rc=$?
 echo "train exit code $rc (0: finished, 130 or 124: stopped at the wall time, resumable)"
-$PY -m tpo_jax.archive pack "$RUNS/$name" "$OUT" || exit 2
+$PY -m tpo_jax.archive pack --slim "$RUNS/$name" "$OUT" || exit 2
 exit $rc

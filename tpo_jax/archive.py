@@ -1,6 +1,6 @@
 """A run directory as a few bounded files, and back: long runs continued across short sessions.
 
-    python -m tpo_jax.archive pack runs/<name> OUT_DIR [--max_mb 15]  # <name>.tar.gz.000, ...
+    python -m tpo_jax.archive pack runs/<name> OUT_DIR [--max_mb 15] [--slim]  # <name>.tar.gz.000, ...
     python -m tpo_jax.archive unpack PARTS_DIR RUN_ROOT                 # RUN_ROOT/<name>/ again
 
 A machine lent for minutes at a time (the GPU device: ten-minute commands, files back of at most
@@ -9,6 +9,10 @@ run, and the next session unpacks it and continues with `--resume`, bit for bit
 (benchmarks/gpu_run.sh). The archive is a gzipped tar of the run folder cut into numbered parts;
 `unpack` checks that every part is there (the manifest lists them with their sizes and SHA-256)
 before it writes anything, and refuses to overwrite an existing run folder.
+
+`--slim` leaves out the checkpoints a resume does not read: of each `checkpoints/` folder it keeps
+the newest step and the switch iteration's (the PPO checkpoint a TPO branch starts from), so a
+5-seed hopper pair in flight is about a third of its full size.
 """
 
 from __future__ import annotations
@@ -28,16 +32,42 @@ class ArchiveError(RuntimeError):
   """A missing, damaged or mismatched archive; one line for the user."""
 
 
-def pack(run_dir: str, out_dir: str, max_bytes: int = 15 * 2**20) -> list[str]:
+def _left_out_steps(run_dir: str) -> set[str]:
+  """Checkpoint step folders (paths) that `--slim` leaves out: all but the newest of each
+  `checkpoints/` folder and the run's switch iteration."""
+  from tpo_jax import config as config_lib
+  from tpo_jax import run_dir as run_dir_lib
+
+  try:
+    switch = config_lib.from_dict(run_dir_lib.read_record(run_dir), check=False).switch_iteration
+  except (ValueError, KeyError, OSError):
+    switch = None
+  left_out = set()
+  for root, dirs, _ in os.walk(run_dir):
+    if os.path.basename(root) != "checkpoints":
+      continue
+    steps = sorted(int(d) for d in dirs if d.isdigit())
+    keep = {steps[-1], switch} if steps else set()
+    left_out |= {os.path.join(root, str(step)) for step in steps if step not in keep}
+  return left_out
+
+
+def pack(run_dir: str, out_dir: str, max_bytes: int = 15 * 2**20, slim: bool = False) -> list[str]:
   """Writes `run_dir` as <name>.tar.gz.000, .001, ... (each <= max_bytes) and <name>.manifest.json
-  into `out_dir`. Returns the paths written."""
+  into `out_dir`; `slim` leaves out the checkpoints a resume does not read. Returns the paths
+  written."""
   run_dir = os.path.abspath(run_dir)
   name = os.path.basename(run_dir)
   if not os.path.isdir(run_dir):
     raise ArchiveError(f"run directory {run_dir} does not exist")
+  left_out = _left_out_steps(run_dir) if slim else set()
   buffer = io.BytesIO()
   with tarfile.open(fileobj=buffer, mode="w:gz") as tar:
-    tar.add(run_dir, arcname=name)
+    for root, dirs, files in os.walk(run_dir):
+      dirs[:] = sorted(d for d in dirs if os.path.join(root, d) not in left_out)
+      for entry in [root] + [os.path.join(root, f) for f in sorted(files)]:
+        rel = os.path.relpath(entry, run_dir)
+        tar.add(entry, arcname=name if rel == "." else os.path.join(name, rel), recursive=False)
   data = buffer.getvalue()
   os.makedirs(out_dir, exist_ok=True)
   parts, paths = [], []
@@ -103,13 +133,16 @@ def main(argv: list[str] | None = None) -> int:
   pk.add_argument("run_dir")
   pk.add_argument("out_dir")
   pk.add_argument("--max_mb", type=float, default=15.0, help="largest part, MiB (default 15)")
+  pk.add_argument(
+    "--slim", action="store_true", help="only the checkpoints a resume reads (newest, switch)"
+  )
   up = sub.add_parser("unpack", help="bounded parts -> run folder")
   up.add_argument("parts_dir")
   up.add_argument("run_root")
   args = p.parse_args(argv)
   try:
     if args.command == "pack":
-      for path in pack(args.run_dir, args.out_dir, int(args.max_mb * 2**20)):
+      for path in pack(args.run_dir, args.out_dir, int(args.max_mb * 2**20), args.slim):
         print(path)
     else:
       print(unpack(args.parts_dir, args.run_root))
