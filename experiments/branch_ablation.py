@@ -26,6 +26,7 @@ may run); a finished branch is skipped, or continued if the spec's `total` grew.
 
 from __future__ import annotations
 
+import argparse
 import glob
 import hashlib
 import json
@@ -234,18 +235,25 @@ def table(spec: dict, rows: list[dict]) -> str:
 
 
 def main() -> None:
-  path = sys.argv[1]
-  only = None
-  if "--only" in sys.argv:
-    only = sys.argv[sys.argv.index("--only") + 1].split(",")
-  with open(path) as f:
-    spec = json.load(f)
+  p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  p.add_argument("spec", help="the spec's JSON file (experiments/ablations/...)")
+  p.add_argument("--only", type=lambda v: v.split(","), help="run only these branches: a,b")
+  p.add_argument("--table", action="store_true", help="rebuild the table from the rows alone")
+  p.add_argument("--resume", action="store_true", help="save branch states, continue from them")
+  args = p.parse_args()
+  path, only = args.spec, args.only
+  try:
+    with open(path) as f:
+      spec = json.load(f)
+  except (OSError, ValueError) as e:
+    sys.exit(f"error: spec {path} cannot be read: {e}")
+  unknown = sorted(set(only or ()) - set(spec.get("branches", {})) - {"switch"})
+  if unknown:
+    sys.exit(f"error: --only names no branch of {path}: {', '.join(unknown)}")
   stem = os.path.splitext(path)[0]
   out = f"{stem}.{','.join(only)}.jsonl" if only else f"{stem}.jsonl"
-  resume = None
-  if "--resume" in sys.argv:
-    resume = os.path.join(BRANCHES, os.path.basename(stem))
-  if "--table" not in sys.argv:
+  resume = os.path.join(BRANCHES, os.path.basename(stem)) if args.resume else None
+  if not args.table:
     if os.path.exists(out) and resume is None:
       os.remove(out)
     run(spec, out, only, resume)
