@@ -51,7 +51,8 @@ def test_unpack_refuses_a_missing_or_damaged_part_before_writing(tmp_path):
 
 def test_slim_pack_keeps_the_newest_and_the_switch_checkpoints(tmp_path):
   run = tmp_path / "runs" / "pair"
-  record = {"env": "point", "num_envs": 2, "unroll_length": 4, "total_steps": 80, "switch_ratio": 0.5}
+  record = {"env": "point", "num_envs": 2, "unroll_length": 4, "total_steps": 80}
+  record["switch_ratio"] = 0.5
   run.mkdir(parents=True)
   (run / "config.json").write_text(json.dumps(record))  # 10 iterations, the switch at 5
   steps = {"ppo": (2, 5, 7, 9), "tpo": (6, 8)}
@@ -64,7 +65,12 @@ def test_slim_pack_keeps_the_newest_and_the_switch_checkpoints(tmp_path):
   target = archive.unpack(str(tmp_path / "out"), str(tmp_path / "elsewhere"))
   kept = {b: sorted(os.listdir(os.path.join(target, b, "checkpoints"))) for b in steps}
   assert kept == {"ppo": ["5", "9"], "tpo": ["8"]}
-  for rel in ("config.json", "ppo/metrics.jsonl", "tpo/checkpoints/8/state", "ppo/checkpoints/5/state"):
+  for rel in (
+    "config.json",
+    "ppo/metrics.jsonl",
+    "tpo/checkpoints/8/state",
+    "ppo/checkpoints/5/state",
+  ):
     assert open(os.path.join(target, rel), "rb").read() == (run / rel).read_bytes()
   archive.pack(str(run), str(tmp_path / "full"))  # without --slim, every step
   full = archive.unpack(str(tmp_path / "full"), str(tmp_path / "again"))

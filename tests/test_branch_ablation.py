@@ -69,3 +69,21 @@ def test_a_resumed_branch_ends_where_one_run_ends(tmp_path, monkeypatch):
     branch_ablation._restore(state + ".default.pkl", settings.replace("tpo", "ppo"), None, 2, 7)
   with pytest.raises(SystemExit, match="past iteration 6"):
     branch_ablation._restore(state + ".default.pkl", settings, None, 2, 6)
+
+
+def test_bad_arguments_stop_with_one_line_before_anything_runs(tmp_path, monkeypatch, capsys):
+  spec = tmp_path / "spec.json"
+  spec.write_text(json.dumps(SPEC))
+  (tmp_path / "broken.json").write_text("{not json")
+  cases = [
+    ([str(tmp_path / "missing.json")], "cannot be read"),
+    ([str(tmp_path / "broken.json")], "cannot be read"),
+    ([str(spec), "--only", "default,nope"], "names no branch of"),
+  ]
+  for argv, message in cases:
+    monkeypatch.setattr(sys, "argv", ["branch_ablation.py", *argv])
+    with pytest.raises(SystemExit) as stop:
+      branch_ablation.main()
+    text = str(stop.value.code)
+    assert text.startswith("error: ") and message in text and "\n" not in text
+  assert sorted(os.listdir(tmp_path)) == ["broken.json", "spec.json"]  # nothing written

@@ -1,7 +1,7 @@
 """A run directory as a few bounded files, and back: long runs continued across short sessions.
 
-    python -m tpo_jax.archive pack runs/<name> OUT_DIR [--max_mb 15] [--slim]  # <name>.tar.gz.000, ...
-    python -m tpo_jax.archive unpack PARTS_DIR RUN_ROOT                 # RUN_ROOT/<name>/ again
+    python -m tpo_jax.archive pack runs/<name> OUT_DIR [--max_mb 15] [--slim]  # <name>.tar.gz.*
+    python -m tpo_jax.archive unpack PARTS_DIR RUN_ROOT       # RUN_ROOT/<name>/ again
 
 A machine lent for minutes at a time (the GPU device: ten-minute commands, files back of at most
 16 MB each) trains for a bounded wall time, stops cleanly (Ctrl-C saves a checkpoint), packs the
