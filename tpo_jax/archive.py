@@ -12,7 +12,7 @@ before it writes anything, and refuses to overwrite an existing run folder.
 
 `--slim` leaves out the checkpoints a resume does not read: of each `checkpoints/` folder it keeps
 the newest step and the switch iteration's (the PPO checkpoint a TPO branch starts from), so a
-5-seed hopper pair in flight is about a third of its full size.
+5-seed hopper pair in flight is 8 MB instead of 21.
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ class ArchiveError(RuntimeError):
 def _left_out_steps(run_dir: str) -> set[str]:
   """Checkpoint step folders (paths) that `--slim` leaves out: all but the newest of each
   `checkpoints/` folder and the run's switch iteration."""
+  # Imported here: the config reads the envs (jax, MJX); packing and unpacking need neither.
   from tpo_jax import config as config_lib
   from tpo_jax import run_dir as run_dir_lib
 
