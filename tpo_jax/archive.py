@@ -32,25 +32,24 @@ class ArchiveError(RuntimeError):
   """A missing, damaged or mismatched archive; one line for the user."""
 
 
-def _left_out_steps(run_dir: str) -> set[str]:
-  """Checkpoint step folders (paths) that `--slim` leaves out: all but the newest of each
-  `checkpoints/` folder and the run's switch iteration."""
+def _switch_iteration(run_dir: str) -> int | None:
+  """The run's switch iteration from its config.json (None where it has none to read)."""
   # Imported here: the config reads the envs (jax, MJX); packing and unpacking need neither.
   from tpo_jax import config as config_lib
   from tpo_jax import run_dir as run_dir_lib
 
   try:
-    switch = config_lib.from_dict(run_dir_lib.read_record(run_dir), check=False).switch_iteration
+    return config_lib.from_dict(run_dir_lib.read_record(run_dir), check=False).switch_iteration
   except (ValueError, KeyError, OSError):
-    switch = None
-  left_out = set()
-  for root, dirs, _ in os.walk(run_dir):
-    if os.path.basename(root) != "checkpoints":
-      continue
-    steps = sorted(int(d) for d in dirs if d.isdigit())
-    keep = {steps[-1], switch} if steps else set()
-    left_out |= {os.path.join(root, str(step)) for step in steps if step not in keep}
-  return left_out
+    return None
+
+
+def _resume_steps(dirs: list[str], switch: int | None) -> list[str]:
+  """Of a `checkpoints/` folder's entries, what a resume reads: the newest step, the switch's,
+  and anything that is not a step."""
+  steps = [int(d) for d in dirs if d.isdigit()]
+  keep = {max(steps), switch} if steps else set()
+  return [d for d in dirs if not d.isdigit() or int(d) in keep]
 
 
 def pack(run_dir: str, out_dir: str, max_bytes: int = 15 * 2**20, slim: bool = False) -> list[str]:
@@ -61,11 +60,13 @@ def pack(run_dir: str, out_dir: str, max_bytes: int = 15 * 2**20, slim: bool = F
   name = os.path.basename(run_dir)
   if not os.path.isdir(run_dir):
     raise ArchiveError(f"run directory {run_dir} does not exist")
-  left_out = _left_out_steps(run_dir) if slim else set()
+  switch = _switch_iteration(run_dir) if slim else None
   buffer = io.BytesIO()
   with tarfile.open(fileobj=buffer, mode="w:gz") as tar:
     for root, dirs, files in os.walk(run_dir):
-      dirs[:] = sorted(d for d in dirs if os.path.join(root, d) not in left_out)
+      if slim and os.path.basename(root) == "checkpoints":
+        dirs[:] = _resume_steps(dirs, switch)
+      dirs.sort()
       for entry in [root] + [os.path.join(root, f) for f in sorted(files)]:
         rel = os.path.relpath(entry, run_dir)
         tar.add(entry, arcname=name if rel == "." else os.path.join(name, rel), recursive=False)
