@@ -71,7 +71,7 @@ def test_a_resumed_branch_ends_where_one_run_ends(tmp_path, monkeypatch):
     branch_ablation._restore(state + ".default.pkl", settings, None, 2, 6)
 
 
-def test_bad_arguments_stop_with_one_line_before_anything_runs(tmp_path, monkeypatch, capsys):
+def test_bad_arguments_stop_with_one_line_before_anything_runs(tmp_path, monkeypatch):
   spec = tmp_path / "spec.json"
   spec.write_text(json.dumps(SPEC))
   (tmp_path / "broken.json").write_text("{not json")
