@@ -60,6 +60,7 @@ ROWS = (
   Row("cartpole_swingup", "proving_ground/cpu_suite_mjx_s16_replay2_bounded"),
   Row("inverted_double_pendulum", "proving_ground/cpu_suite_mjx_idp_replay2_bounded"),
   Row("hopper", "mujoco/hopper_cpu"),
+  Row("hopper", "mujoco/hopper_h200"),
   Row("hopper", "mujoco/superseded/hopper_cpu"),
   Row("hopper", "mujoco/superseded/table3_hopper_1m_h200"),
 )
