@@ -104,6 +104,14 @@ def _prefix(ident: str, switch: int, init, step, log):
   return state, metrics
 
 
+def _logged(out: str, branch: str) -> bool:
+  """Whether `out` (a rows file, perhaps not there yet) already holds a row of `branch`."""
+  if not os.path.exists(out):
+    return False
+  with open(out) as f:
+    return any(json.loads(line)["branch"] == branch for line in f if line.strip())
+
+
 def _restore(path: str | None, settings: str, prefix, switch: int, total: int):
   """Where a branch starts: (state, next iteration), the prefix's or the one saved at `path`,
   checked against the branch it is to continue (next iteration `total`: it has finished)."""
@@ -148,7 +156,8 @@ def run(spec: dict, out: str, only: list[str] | None = None, resume: str | None 
   # The prefix depends on these alone; specs (and processes) that share them share one PPO run.
   ident = json.dumps([env_name, seeds, base, spec.get("key", 0), switch], sort_keys=True)
   state, metrics = _prefix(ident, switch, init, step, log)
-  log("switch", switch - 1, metrics, evaluate(state))
+  if not (resume and _logged(out, "switch")):  # a resumed run's rows go on where they stopped
+    log("switch", switch - 1, metrics, evaluate(state))
   prefix = state
   if only == ["switch"]:
     return

@@ -52,16 +52,17 @@ def test_a_resumed_branch_ends_where_one_run_ends(tmp_path, monkeypatch):
   with open(state + ".default.pkl", "rb") as f:
     _, first, settings = pickle.load(f)
   assert first == 6
-  # ... then continued to iteration 7 from that state: the end of the run made in one go.
-  again = tmp_path / "again.jsonl"
-  branch_ablation.run(SPEC, str(again), resume=state)
+  assert [r["it"] for r in _rows(cut) if r["branch"] == "default"] == [4, 5]
+  # ... then continued to iteration 7 from that state, into the same rows file: the end of the
+  # run made in one go.
+  branch_ablation.run(SPEC, str(cut), resume=state)
   final = lambda rows: next(r for r in rows if r["branch"] == "default" and r["it"] == 6)
-  one, resumed = final(_rows(whole)), final(_rows(again))
+  one, resumed = final(_rows(whole)), final(_rows(cut))
   np.testing.assert_array_equal(one["eval"], resumed["eval"])
   np.testing.assert_array_equal(one["train/return"], resumed["train/return"])
-  # The resumed run writes no row of the iterations before its state, and its end is saved.
-  assert [r["it"] for r in _rows(again) if r["branch"] == "default"] == [6]
-  assert [r["it"] for r in _rows(cut) if r["branch"] == "default"] == [4, 5]
+  # The resumed run writes no row twice (the switch's neither), and its end is saved.
+  rows = [(r["branch"], r["it"]) for r in _rows(cut)]
+  assert rows == [("switch", 1), ("default", 4), ("default", 5), ("default", 6)]
   with open(state + ".default.pkl", "rb") as f:
     assert pickle.load(f)[1] == 7
   # A saved state is not continued under other settings, nor past the spec's end.
